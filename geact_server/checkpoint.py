@@ -44,19 +44,25 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+def _state(module: torch.nn.Module, dtype: torch.dtype | None = None) -> dict[str, torch.Tensor]:
+    """The state dict on CPU; with `dtype`, parameters are cast to it (buffers such as the latent
+    statistics keep their precision: they are few, and they set the latent scale everywhere)."""
+    params = {k for k, _ in module.named_parameters()}
     # clone: safetensors refuses tensors that share storage (e.g. expanded or tied views)
-    return {k: v.detach().cpu().contiguous().clone() for k, v in module.state_dict().items()}
+    return {k: (v.detach().to(dtype) if dtype is not None and k in params and v.is_floating_point() else v.detach())
+            .cpu().contiguous().clone() for k, v in module.state_dict().items()}
 
 
-def save_policy(policy, directory: str | Path) -> Path:
+def save_policy(policy, directory: str | Path, dtype: torch.dtype | None = None) -> Path:
+    """Write the checkpoint directory; `dtype` (e.g. torch.float16) stores the weights smaller,
+    and loading casts them back to float32."""
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(policy.cfg.to_dict(), indent=2))
     for name in COMPONENTS:
         if getattr(policy, name) is None:
             raise CheckpointError(f"cannot save a partial policy: component {name!r} was not built")
-        save_file(_state(getattr(policy, name)), str(out / f"{name}.safetensors"), metadata={"format": FORMAT})
+        save_file(_state(getattr(policy, name), dtype), str(out / f"{name}.safetensors"), metadata={"format": FORMAT})
     norm = {}
     for emb, stats in policy.norm.items():
         norm.update(stats.to_tensors(emb))
@@ -91,7 +97,7 @@ def read_manifest(directory: str | Path) -> dict:
 
 
 def load_policy(directory: str | Path, verify: bool = True, components=("coae", "vlm", "svp", "idm")):
-    from geact_server.policy import Policy
+    from geact_server.policy import Policy, _component
 
     root = Path(directory)
     manifest = read_manifest(root)
@@ -104,14 +110,27 @@ def load_policy(directory: str | Path, verify: bool = True, components=("coae", 
     cfg = PolicyConfig.from_dict(json.loads((root / "config.json").read_text()))
     norm_t = load_file(str(root / "norm.safetensors"))
     norm = {emb: NormStats.from_tensors(norm_t, emb) for emb in cfg.embodiments}
-    policy = Policy(cfg, norm=norm, components=components)
+    # The trained components are built on the meta device (no memory, no random init: the weights
+    # come from the files), then take the loaded tensors as their own (assign=True).
+    policy = Policy(cfg, norm=norm, components=[c for c in components if c not in COMPONENTS])
     for name in COMPONENTS:
-        module = getattr(policy, name)
-        if module is None:
+        if name not in components:
             continue
-        missing, unexpected = module.load_state_dict(load_file(str(root / f"{name}.safetensors")), strict=False)
-        # non-persistent buffers (e.g. the SVP's fixed position table) are rebuilt, not stored
+        with torch.device("meta"):
+            module = _component(name, cfg)
+        path = root / f"{name}.safetensors"
+        state = {k: v.float() if v.is_floating_point() else v for k, v in load_file(str(path)).items()}
+        missing, unexpected = module.load_state_dict(state, strict=False, assign=True)
         if missing or unexpected:
-            raise CheckpointError(f"{root / (name + '.safetensors')}: missing keys {missing[:5]}, "
-                                  f"unexpected keys {unexpected[:5]}")
+            raise CheckpointError(f"{path}: missing keys {missing[:5]}, unexpected keys {unexpected[:5]}")
+        # non-persistent buffers (e.g. the SVP's fixed position table) are rebuilt, not stored
+        for sub in module.modules():
+            if any(b.is_meta for b in sub.buffers(recurse=False)):
+                if not hasattr(sub, "rebuild_buffers"):
+                    raise CheckpointError(f"{path}: {type(sub).__name__} has buffers that are neither stored "
+                                          "nor rebuilt (define rebuild_buffers)")
+                sub.rebuild_buffers()
+        setattr(policy, name, module)
+    policy.components = tuple(c for c in ("coae", "vlm", "svp", "idm") if c in components)
+    policy.eval()
     return policy

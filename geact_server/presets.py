@@ -83,6 +83,12 @@ PRESETS.register("small", _build(
     "small", VLM_PRESETS.get("small"), COAE_PRESETS.get("small"),
     svp=dict(width=96, heads=2, shared_blocks=3, head_blocks=1, gate_hidden=64, freq_dim=64, null_text_tokens=4),
     idm=dict(width=128, heads=4, blocks=4, freq_dim=64)))
+# `geact recipe sim`: small's planner and IDM widths on the cheap space-to-depth CoAE (models/coae.py),
+# 64 latent channels; sized so the whole recipe trains on a 2-core CPU (docs/training.md).
+PRESETS.register("sim", _build(
+    "sim", VLM_PRESETS.get("small"), COAE_PRESETS.get("sim"),
+    svp=dict(width=128, heads=4, shared_blocks=3, head_blocks=1, gate_hidden=64, freq_dim=64, null_text_tokens=4),
+    idm=dict(width=128, heads=4, blocks=4, freq_dim=64)))
 PRESETS.register("debug", _build(
     "debug", VLM_PRESETS.get("debug"), COAE_PRESETS.get("debug"),
     svp=dict(width=32, heads=2, shared_blocks=2, head_blocks=1, gate_hidden=16, freq_dim=32, null_text_tokens=2),

@@ -6,15 +6,19 @@ own stage), so SVP / IDM / cotrain read latents instead of decoding and encoding
 
 The key hashes every CoAE tensor (weights and latent statistics), so a changed checkpoint maps to
 a new folder; folders of other keys under <root> are deleted when a new one is built.
+
+Building is resumable: each episode file is written to a temporary name and renamed, so a killed
+build leaves only whole files, and the next build skips every episode already on disk.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Optional, Sequence
 
 import torch
 from safetensors.torch import load_file, save_file
@@ -53,9 +57,13 @@ class LatentCache:
         return m.get("format") == FORMAT and m.get("coae_sha256") == self.key and all(
             k in m.get("sources", {}) for k in self._keys)
 
+    def total_episodes(self) -> int:
+        return sum(len(s.ds) for s in self.sources)
+
     @torch.no_grad()
-    def build(self, batch: int = 16, progress=None) -> "LatentCache":
-        """Encode every frame of every episode (resized to 256x384) unless already complete."""
+    def build(self, batch: int = 16, progress: Optional[Callable[[int, int], None]] = None) -> "LatentCache":
+        """Encode every frame of every episode (resized to 256x384) unless already complete.
+        `progress(done, total)` is called once per episode (skipped episodes included)."""
         from geact_server.data.dataset import resize_frames
 
         if self.is_complete():
@@ -66,18 +74,27 @@ class LatentCache:
         was_training = self.coae.training
         self.coae.eval()
         meta = {"format": FORMAT, "coae_sha256": self.key, "sources": {}}
+        done, total = 0, self.total_episodes()
         for src, skey in zip(self.sources, self._keys):
             out = self.dir / skey
             out.mkdir(parents=True, exist_ok=True)
             for e in range(len(src.ds)):
+                path = out / f"ep{e:06d}.safetensors"
+                done += 1
+                if path.is_file():  # written by an earlier, interrupted build (renames are atomic)
+                    if progress:
+                        progress(done, total)
+                    continue
                 tensors = {}
                 for view in src.views:
                     frames = resize_frames(src.ds.frames(e, view))
                     tensors[view] = torch.cat([self.coae.encode_uint8(frames[i:i + batch]).float().cpu()
                                                for i in range(0, len(frames), batch)])  # [T, N, C]
-                save_file(tensors, str(out / f"ep{e:06d}.safetensors"))
+                tmp = path.with_suffix(".tmp")
+                save_file(tensors, str(tmp))
+                os.replace(tmp, path)
                 if progress:
-                    progress()
+                    progress(done, total)
             meta["sources"][skey] = str(src.root)
         (self.dir / "meta.json").write_text(json.dumps(meta, indent=2))
         self.coae.train(was_training)

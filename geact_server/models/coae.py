@@ -85,8 +85,14 @@ def _infer_grid(tokens: int, aspect: float) -> tuple[int, int]:
 class CoAEConfig:
     """DC-AE layout (diffusers `AutoencoderDC` arguments) + frame size + alignment teachers.
 
-    Per-stage tuples have one entry per stage; the spatial factor is 2**(stages - 1). Stage 0 may have
-    0 layers (the f64c128 layout): then a pixel-unshuffle stem goes straight to stage 1's width.
+    Per-stage tuples have one entry per stage; the spatial factor is space_to_depth * 2**(stages - 1).
+    Stage 0 may have 0 layers (the f64c128 layout): then a pixel-unshuffle stem goes straight to stage
+    1's width.
+
+    `space_to_depth` s > 1 folds each s x s pixel patch into channels before the DC-AE (and unfolds the
+    decoder's output after it): the network then runs at (H/s, W/s) on 3*s*s input channels and needs
+    log2(s) fewer stages. The paper's CoAE is s = 1; the `sim` preset uses it to make a 64x CoAE cheap
+    enough to train on a 2-core CPU (docs/training.md, "The sim CoAE", has the measurements).
     """
 
     block_out_channels: tuple[int, ...]
@@ -106,6 +112,7 @@ class CoAEConfig:
     encoder_out_shortcut: bool = True
     decoder_in_shortcut: bool = True
     decoder_conv_act_fn: str = "relu"
+    space_to_depth: int = 1
     teachers: tuple[TeacherSpec, ...] = ()
     align_hidden: int = 0  # hidden width of each g_k MLP; 0 = the teacher's dim
 
@@ -159,6 +166,9 @@ class CoAEConfig:
         if self.downsample_block_type == "pixel_unshuffle":
             require(all(c % 4 == 0 for c in ch[1:]), own, "block_out_channels",
                     "stages after the first divisible by 4 (pixel-unshuffle conv width)", ch)
+        s = self.space_to_depth
+        require(isinstance(s, int) and s >= 1 and s & (s - 1) == 0, own, "space_to_depth",
+                "a power of two >= 1 (1 = the paper's CoAE)", s)
         require(self.attention_head_dim > 0, own, "attention_head_dim", "an int > 0", self.attention_head_dim)
         for types in (self.encoder_block_types, self.decoder_block_types):
             for i, t in enumerate(types):
@@ -195,7 +205,7 @@ class CoAEConfig:
 
     @property
     def spatial_factor(self) -> int:
-        return 2 ** (self.num_stages - 1)
+        return self.space_to_depth * 2 ** (self.num_stages - 1)
 
     @property
     def latent_grid(self) -> tuple[int, int]:
@@ -229,7 +239,7 @@ class CoAEConfig:
         """The `AutoencoderDC(**kwargs)` arguments of this layout (3 input channels, RGB)."""
         n = self.num_stages
         return dict(
-            in_channels=3,
+            in_channels=3 * self.space_to_depth ** 2,
             latent_channels=self.latent_channels,
             attention_head_dim=self.attention_head_dim,
             encoder_block_types=self.encoder_block_types,
@@ -345,6 +355,15 @@ COAE_PRESETS.register("f64c128", _f64_layout(F64_CHANNELS, F64_ENC_LAYERS, F64_D
 # exact DC-AE code path and halves CPU latency versus one full-resolution ResBlock (1.61M params either way).
 COAE_PRESETS.register("small", _f64_layout(TINY_CHANNELS, (0,) + (1,) * 6, (0,) + (1,) * 6, 32))
 # ~0.41M for unit tests and the CPU end-to-end run; head_dim 8 so the 16-wide ViT stage has 2 heads.
+# The sim preset's CoAE (`geact recipe sim`): 8x8 space-to-depth, then four stages (8x) at 32x48 ->
+# 4x6, 64 latent channels, 3.8M parameters. No full-resolution layer at all: measured side by side
+# with `small`'s in `python benchmarks/coae_variants.py` (docs/training.md).
+COAE_PRESETS.register("sim", CoAEConfig(
+    block_out_channels=(32, 64, 128, 128), encoder_layers_per_block=(1, 2, 2, 2),
+    decoder_layers_per_block=(1, 2, 2, 2), encoder_block_types=("ResBlock",) * 2 + ("EfficientViTBlock",) * 2,
+    decoder_block_types=("ResBlock",) * 2 + ("EfficientViTBlock",) * 2,
+    decoder_norm_types=("batch_norm",) * 2 + ("rms_norm",) * 2, decoder_act_fns=("relu",) * 2 + ("silu",) * 2,
+    latent_channels=64, space_to_depth=8))
 COAE_PRESETS.register("debug", _f64_layout((4, 8, 16, 16, 32, 32, 64), (0,) + (1,) * 6, (0,) + (1,) * 6, 16,
                                            head_dim=8))
 
@@ -424,17 +443,21 @@ class CoAE(nn.Module):
         src: str | Path | AutoencoderDC,
         cfg: CoAEConfig,
         *,
+        init: str = "random",
         perturb: float = 0.0,
         generator: torch.Generator | None = None,
     ) -> "CoAE":
         """Initialize from a DC-AE (a local diffusers dir or a module) with the same layout and
-        cfg.latent_channels = k x its latent width, by the exact transfer of `coae_transfer`."""
+        cfg.latent_channels = k x its latent width (Sec. 3.1). Every compatible tensor is copied; the
+        widened latent follows `coae_transfer.expand_latent_channels`: init="random" (the paper: the
+        newly introduced parameters randomly initialized from `generator`) or "copy" (each old channel
+        repeated k times, exactly function-preserving). Alignment heads start fresh."""
         ae = load_dcae(src) if isinstance(src, (str, Path)) else src
         bad = dcae_config_mismatches(ae, cfg.diffusers_kwargs(), ignore=("latent_channels",))
         if bad:
             raise ConfigError("CoAE.from_dcae", "src", "a DC-AE with the config's layout", "; ".join(bad))
         if int(ae.config["latent_channels"]) != cfg.latent_channels or perturb > 0:
-            ae = expand_latent_channels(ae, cfg.latent_channels, perturb=perturb, generator=generator)
+            ae = expand_latent_channels(ae, cfg.latent_channels, init=init, perturb=perturb, generator=generator)
         return cls(cfg, ae=ae)
 
     def save(self, directory: str | Path) -> Path:
@@ -489,6 +512,8 @@ class CoAE(nn.Module):
         _check(images.ndim == 4 and tuple(images.shape[1:]) == (3, h, w) and images.is_floating_point(),
                "CoAE.encode", "images", f"float [B, 3, {h}, {w}] in [-1, 1]", images)
         x = images.to(self._param())
+        if self.cfg.space_to_depth > 1:
+            x = F.pixel_unshuffle(x, self.cfg.space_to_depth)          # [B, 3*s*s, H/s, W/s]
         z = self.ae.encode(x).latent                                   # [B, C, h/64, w/64]
         z = z.flatten(2).transpose(1, 2)                               # [B, N, C], N row-major (h, w)
         if standardize:
@@ -505,7 +530,10 @@ class CoAE(nn.Module):
         if standardized:
             z = z * self.latent_std + self.latent_mean                 # [B, N, C] raw latent scale
         z = z.transpose(1, 2).reshape(z.shape[0], c, gh, gw)           # [B, C, h, w]
-        return self.ae.decode(z).sample                                # [B, 3, H, W]
+        x = self.ae.decode(z).sample                                   # [B, 3*s*s, H/s, W/s]
+        if self.cfg.space_to_depth > 1:
+            x = F.pixel_shuffle(x, self.cfg.space_to_depth)            # [B, 3, H, W]
+        return x
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns (reconstruction [B, 3, H, W], tokens [B, N, C])."""

@@ -1,5 +1,6 @@
-"""DC-AE -> CoAE weight transfer (paper Sec. 3.1: "initialize CoAE from the 128-channel DC-AE ...
-expanding the latent width to 512 channels").
+"""DC-AE -> CoAE weight transfer (paper Sec. 3.1: "We initialize CoAE from the 128-channel DC-AE by
+transferring its compatible weights, while expanding the latent width to 512 channels and randomly
+initializing the newly introduced parameters").
 
 Going from L to L' = k*L latent channels changes exactly three tensors of diffusers' `AutoencoderDC`:
 `encoder.conv_out.{weight,bias}` and `decoder.conv_in.weight`. Two parameter-free shortcuts change
@@ -9,23 +10,32 @@ with them (diffusers/models/autoencoders/autoencoder_dc.py):
   (16 -> 4 for 2048 channels, 128 -> 512 latents);
 * decoder in shortcut: `h = conv_in(z) + z.repeat_interleave(R, dim=1)`, R = C_last // L.
 
-`expand_latent_channels` builds weights for which the new encoder outputs every old latent channel k
-times (`z' = z.repeat_interleave(k, dim=1)`) and the new decoder maps `z'` back to exactly the old
-decoder's input, so `decode'(encode'(x)) == decode(encode(x))` up to float rounding:
+Every other tensor has the same shape in both models and is copied. Old latent channel c sits at new
+channel c*k: the shortcut group of new channel c*k is the first quarter (1/k) of old channel c's group,
+so this is the placement that keeps the shortcut structure. Two initializations of the three changed
+tensors (`init`):
 
-* encoder: copy row c of conv_out to rows c*k .. c*k+k-1, then add to the centre tap of new row c'
-  `+1/G` on the old group of c and `-1/G'` on its own (smaller) new group, which swaps the new
-  shortcut's average for the old one (the centre tap sees the same pixel, padding never touches it);
-* decoder: conv_in columns c*k+j get W[:, c] / k, so the k identical copies sum back to W[:, c] z_c;
-  the new shortcut `repeat_interleave(R/k)` of the k-times-repeated latent equals the old one exactly.
-
-The paper says the new parameters are "randomly initialized"; the exact transfer keeps the DC-AE's
-reconstruction on day one instead, and `perturb > 0` adds noise to the new encoder rows to break the
-symmetry between copies (the outputs then differ from DC-AE by O(perturb)).
+* ``"random"`` (default, the paper's): new channel c*k is old channel c exactly -- row c of conv_out
+  and the bias are copied, and its centre tap gets `+1/G` on old channel c's group and `-1/G'` on its
+  own new group, which swaps the new shortcut's average for the old one (the centre tap sees the same
+  pixel; padding never touches it), so `z'[:, ::k] == z`; decoder conv_in column c*k is old column c.
+  The k-1 other channels of every group (their encoder rows and bias, their decoder columns) are the
+  newly introduced parameters and are drawn from PyTorch's default Conv2d init (kaiming-uniform,
+  bound 1/sqrt(fan_in)) -- 3/4 of the 512 channels start as new features, not copies of DC-AE's.
+  Reconstruction is not DC-AE's on day one (the new channels and the decoder's 4x-finer shortcut
+  feed the decoder new inputs); CoAE training starts from there.
+* ``"copy"`` (function-preserving, not the paper's): the new encoder emits every old channel k times
+  (`z' = z.repeat_interleave(k, dim=1)`, same centre-tap correction on every copy) and decoder conv_in
+  columns c*k+j get W[:, c] / k, so the k identical copies sum back to W[:, c] z_c and the new
+  shortcut `repeat_interleave(R/k)` of the repeated latent equals the old one: `decode'(encode'(x)) ==
+  decode(encode(x))` up to float rounding. It keeps DC-AE's reconstruction on day one, but starts the
+  512 channels as four copies of 128 (the latent carries DC-AE's information, no more); `perturb > 0`
+  adds noise to the copied encoder rows to break the symmetry (outputs then differ by O(perturb)).
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import torch
@@ -36,6 +46,7 @@ if TYPE_CHECKING:  # diffusers is imported where a model is built: config-only u
 
 # The only tensors whose shape depends on latent_channels (checked at run time, see below).
 LATENT_DEPENDENT_KEYS = ("encoder.conv_out.weight", "encoder.conv_out.bias", "decoder.conv_in.weight")
+TRANSFER_INITS = ("random", "copy")
 
 
 def load_dcae(
@@ -90,18 +101,41 @@ def dcae_config_mismatches(ae: AutoencoderDC, expected: dict, ignore: tuple[str,
     return out
 
 
+def _default_conv_init(shape: tuple[int, ...], fan_in: int, generator: torch.Generator | None) -> torch.Tensor:
+    """float64 U(-1/sqrt(fan_in), 1/sqrt(fan_in)): what `nn.Conv2d.reset_parameters` draws for weight
+    (kaiming_uniform with a=sqrt(5)) and bias, here from an explicit generator."""
+    bound = 1.0 / math.sqrt(fan_in)
+    return (torch.rand(shape, generator=generator, dtype=torch.float64) * 2 - 1) * bound
+
+
+def new_latent_channels_mask(old_latent_channels: int, new_latent_channels: int) -> torch.Tensor:
+    """bool [L']: True on the channels `init="random"` introduces (every channel but c*k, c < L)."""
+    k = new_latent_channels // old_latent_channels
+    mask = torch.ones(new_latent_channels, dtype=torch.bool)
+    mask[::k] = False
+    return mask
+
+
 def expand_latent_channels(
     src: AutoencoderDC,
     new_latent_channels: int,
     *,
+    init: str = "random",
     perturb: float = 0.0,
     generator: torch.Generator | None = None,
 ) -> AutoencoderDC:
-    """Return a new `AutoencoderDC` with `new_latent_channels` (an integer multiple k of the source's) whose
-    encoder emits each old latent channel k times and whose reconstruction equals the source's exactly.
+    """Return a new `AutoencoderDC` with `new_latent_channels` (an integer multiple k of the source's):
+    every tensor of the source copied, and the three latent-width tensors built by `init` (module doc):
+    "random" keeps old channel c at new channel c*k and randomly initializes the rest, "copy" repeats
+    every old channel k times (exactly function-preserving). `generator` seeds the random parts.
 
     `src` is left untouched (the new model owns copies of all tensors).
     """
+    if init not in TRANSFER_INITS:
+        raise ValueError(f"expand_latent_channels: init must be one of {TRANSFER_INITS}, got {init!r}")
+    if perturb and init != "copy":
+        raise ValueError("expand_latent_channels: perturb only applies to init='copy' "
+                         "(init='random' already starts the new channels from random weights)")
     old = int(src.config["latent_channels"])
     if new_latent_channels < old or new_latent_channels % old != 0:
         raise ValueError(
@@ -140,6 +174,7 @@ def expand_latent_channels(
             f"expand_latent_channels: expected only {LATENT_DEPENDENT_KEYS} to change shape, got {changed}"
         )
     sd = {key: t.detach().clone() for key, t in src_sd.items()}
+    fresh = new_latent_channels_mask(old, new_latent_channels)          # [L'] True = newly introduced
 
     # Encoder conv_out: [L, C, kh, kw] -> [kL, C, kh, kw]; do the arithmetic in float64, cast back once.
     w_old = src_sd["encoder.conv_out.weight"]
@@ -155,15 +190,26 @@ def expand_latent_channels(
         add_old = (cols // g_old == rows // k).double() / g_old         # old group mean of c = c' // k
         sub_new = (cols // g_new == rows).double() / g_new              # new group mean of c'
         w[:, :, kh // 2, kw // 2] += add_old - sub_new
-    if perturb > 0.0:
+    if init == "random":
+        n_new = int(fresh.sum())
+        fan_in = int(w_old.shape[1]) * kh * kw
+        w[fresh] = _default_conv_init((n_new, *w_old.shape[1:]), fan_in, generator)
+        b[fresh] = _default_conv_init((n_new,), fan_in, generator)
+    elif perturb > 0.0:
         noise = torch.randn(w.shape, generator=generator, dtype=torch.float64)
         w += perturb * w_old.double().std() * noise
     sd["encoder.conv_out.weight"] = w.to(w_old.dtype)
     sd["encoder.conv_out.bias"] = b.to(w_old.dtype)
 
-    # Decoder conv_in: [C, L, kh, kw] -> [C, kL, kh, kw], each copy carries 1/k (copies sum back).
+    # Decoder conv_in: [C, L, kh, kw] -> [C, kL, kh, kw].
     wd_old = src_sd["decoder.conv_in.weight"]
-    sd["decoder.conv_in.weight"] = (wd_old.double().repeat_interleave(k, dim=1) / k).to(wd_old.dtype)
+    if init == "random":  # column c*k = old column c; the others are new
+        wd = wd_old.double().repeat_interleave(k, dim=1)
+        fan_in = new_latent_channels * wd_old.shape[2] * wd_old.shape[3]  # the new conv's own fan-in
+        wd[:, fresh] = _default_conv_init((wd.shape[0], int(fresh.sum()), *wd.shape[2:]), fan_in, generator)
+    else:  # each copy carries 1/k (copies sum back)
+        wd = wd_old.double().repeat_interleave(k, dim=1) / k
+    sd["decoder.conv_in.weight"] = wd.to(wd_old.dtype)
 
     dst.load_state_dict(sd, strict=True, assign=True)
     leftover = [name for name, t in list(dst.named_parameters()) + list(dst.named_buffers()) if t.is_meta]

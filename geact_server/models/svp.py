@@ -120,6 +120,11 @@ class SVP(nn.Module):
         self.v_out = FinalLayer(d, cfg.latent_channels)
         self._init_weights()
 
+    def rebuild_buffers(self) -> None:
+        """Recompute the fixed (non-persistent) position table, e.g. after loading on the meta device."""
+        self.register_buffer("pos", sincos_3d(self.cfg.frames, *self.cfg.latent_grid, self.cfg.width),
+                             persistent=False)
+
     def _init_weights(self) -> None:
         init_linear(self)
         nn.init.normal_(self.ada[1].weight, std=0.02)

@@ -8,7 +8,10 @@ so the replay must reproduce the scored latents exactly) and receive the IDM's f
 loss with a fresh action noise and flow time. Three micro-steps (SVP, IDM, E2E) with
 coefficients (1, 0.1, 1) accumulate into one optimizer step, the gradient divided by 3.
 
-`k = N` gives E2E+PT; additionally dropping the two pretraining losses gives E2E.
+`k = N` gives E2E+PT; additionally dropping the two pretraining losses gives E2E. The division
+belongs to the micro-steps (App. B.5: "accumulates three micro-steps ... the accumulated gradient
+divided by three"): E2E has one micro-step and is not divided, so the grad-norm clip of 1.0 acts on
+the same quantity in all three arms -- the mean of the arm's micro-step gradients.
 """
 
 from __future__ import annotations
@@ -37,7 +40,6 @@ class KasoConfig:
     lambda_svp: float = 1.0
     lambda_idm: float = 0.1
     lambda_e2e: float = 1.0
-    micro_steps: int = 3  # the accumulated gradient is divided by this
 
     def __post_init__(self) -> None:
         o = "KasoConfig"
@@ -53,6 +55,12 @@ class KasoConfig:
     @property
     def pretraining_losses(self) -> bool:
         return self.variant != "e2e"
+
+    @property
+    def micro_steps(self) -> int:
+        """Micro-steps accumulated per optimizer step; the accumulated gradient is divided by this:
+        3 (SVP, IDM, E2E) for kaso and e2e-pt, 1 for e2e (its only loss)."""
+        return 3 if self.pretraining_losses else 1
 
 
 @dataclass
@@ -104,7 +112,10 @@ def score_candidates(svp: SVP, idm: IDM, b: KasoBatch, ctx: torch.Tensor, ctx_ma
 
 def kaso_step(svp: SVP, idm: IDM, b: KasoBatch, cfg: KasoConfig = KasoConfig(),
               mf_cfg: MeanFlowConfig = MeanFlowConfig(), generator: Optional[torch.Generator] = None) -> KasoStepResult:
-    """Run the three micro-steps' backward passes (the caller clips and steps the optimizer)."""
+    """Run the micro-steps' backward passes (the caller clips and steps the optimizer).
+
+    losses["loss"] is the objective whose gradient was accumulated: (1 / micro_steps) x the sum of
+    lambda_i x L_i over the arm's micro-steps (L_E2E alone for e2e)."""
     frame_mask = torch.zeros(b.current.shape[0], svp.cfg.frames, device=b.current.device)
     frame_mask[:, svp.cfg.cond_frames:] = 1
     losses: dict[str, float] = {}
@@ -145,4 +156,8 @@ def kaso_step(svp: SVP, idm: IDM, b: KasoBatch, cfg: KasoConfig = KasoConfig(),
     chosen = energies.gather(1, selected)
     losses.update(e2e=l_e2e.item(), energy_chosen=chosen.mean().item(),
                   energy_spread=(energies.max(1).values - energies.min(1).values).mean().item())
+    weighted = cfg.lambda_e2e * losses["e2e"]
+    if cfg.pretraining_losses:
+        weighted += cfg.lambda_svp * losses["svp"] + cfg.lambda_idm * losses["idm"]
+    losses["loss"] = weighted * scale
     return KasoStepResult(losses, energies.detach(), selected, exact)

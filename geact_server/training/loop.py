@@ -11,6 +11,9 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
+import sys
+import threading
 import time
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
@@ -25,7 +28,8 @@ from geact_server.data import LatentCache, ResumableSampler, TrainingData, colla
 from geact_server.data.samples import STAGES, SampleConfig
 from geact_server.normalization import NormStats
 from geact_server.policy import Policy
-from geact_server.training.optim import GRAD_CLIP, build_optimizer, lr_at, set_lr
+from geact_server.models.coae_transfer import TRANSFER_INITS
+from geact_server.training.optim import GRAD_CLIP, build_optimizer, cooldown_steps, lr_at, set_lr
 from geact_server.training.stages import STAGE_CLASSES, CoAEStage, compute_latent_stats
 from geact_server.training.state import (load_train_state, module_state, optimizer_load, restore_rng,
                                          save_train_state)
@@ -34,6 +38,9 @@ from geact_server.training.state import (load_train_state, module_state, optimiz
 STAGE_DEFAULTS = {"coae": dict(batch=8, lr=1e-4, warmup=1000), "svp": dict(batch=8, lr=1e-4, warmup=20_000),
                   "idm": dict(batch=16, lr=1e-4, warmup=5_000), "cotrain": dict(batch=16, lr=1e-4, warmup=5_000)}
 NEEDS_VLM = ("svp", "cotrain")
+# App. B.3: the SVP's rate is "decayed linearly to zero at the end of pretraining"; the paper gives no
+# length, ours is the last 10% of the run (--cooldown; docs/training.md, "Paper fidelity").
+STAGE_COOLDOWN = {"svp": 0.1}
 
 
 @dataclass
@@ -46,12 +53,14 @@ class TrainConfig:
     steps: int = 1000
     batch: Optional[int] = None  # per process
     lr: Optional[float] = None
-    warmup: Optional[int] = None  # default: the paper's, capped at steps // 10
+    warmup: Optional[int] = None  # default: the paper's, capped at steps // 10 (the log says so)
+    cooldown: Optional[float] = None  # final linear decay to 0: steps, or a fraction (< 1); default STAGE_COOLDOWN
     bf16: bool = False
     seed: int = 0
     variant: str = "kaso"
     log_every: int = 10
     ckpt_every: int = 500
+    ckpt_minutes: float = 5.0  # also checkpoint after this much wall time (0: steps only)
     resume: bool = False
     zero1: Optional[bool] = None  # default: on for the paper preset under torchrun
     embodiment: Optional[str] = None
@@ -65,6 +74,9 @@ class TrainConfig:
     keep_checkpoints: int = 3
     latent_stats_samples: int = 256  # coae: rows encoded for the per-channel latent statistics
     progress: bool = True
+    init_dcae: Optional[str] = None  # coae: a local diffusers DC-AE folder to transfer from (Sec. 3.1)
+    dcae_transfer: str = "random"  # "random" (paper: new latent channels random) or "copy" (function-preserving)
+    notes: list = field(default_factory=list, init=False)  # caps and choices, written to the start event
 
     def __post_init__(self) -> None:
         if self.stage not in STAGES:
@@ -72,10 +84,31 @@ class TrainConfig:
         d = STAGE_DEFAULTS[self.stage]
         self.batch = self.batch or d["batch"]
         self.lr = self.lr if self.lr is not None else d["lr"]
-        if self.warmup is None:
-            self.warmup = min(d["warmup"], max(1, self.steps // 10))
         if self.steps < 1 or self.batch < 1:
             raise ValueError(f"TrainConfig: steps and batch must be >= 1, got {self.steps}, {self.batch}")
+        if self.warmup is None:
+            self.warmup = min(d["warmup"], max(1, self.steps // 10))
+            if self.warmup < d["warmup"]:
+                self.notes.append(f"warmup: the {self.stage} default of {d['warmup']} steps capped at {self.warmup} "
+                                  f"(steps // 10) for this {self.steps}-step run; --warmup sets it")
+        elif self.warmup >= self.steps:
+            self.notes.append(f"warmup: {self.warmup} steps >= steps={self.steps}: the rate never reaches lr={self.lr}")
+        want = self.cooldown if self.cooldown is not None else STAGE_COOLDOWN.get(self.stage, 0)
+        if want < 0:
+            raise ValueError(f"TrainConfig.cooldown: expected >= 0 (steps, or a fraction < 1), got {want}")
+        cooldown = cooldown_steps(want, self.steps)
+        room = max(0, self.steps - self.warmup)
+        if cooldown > room:
+            self.notes.append(f"cooldown: {cooldown} steps capped at {room} (steps - warmup)")
+            cooldown = room
+        self.cooldown = cooldown
+        if self.init_dcae is not None:
+            if self.stage != "coae":
+                raise ValueError(f"TrainConfig.init_dcae: only for stage coae, got stage {self.stage!r}")
+            if self.init is not None:
+                raise ValueError("TrainConfig: give --init (a checkpoint) or --init-dcae (a DC-AE folder), not both")
+        if self.dcae_transfer not in TRANSFER_INITS:
+            raise ValueError(f"TrainConfig.dcae_transfer: expected one of {TRANSFER_INITS}, got {self.dcae_transfer!r}")
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
@@ -102,15 +135,27 @@ class Trainer:
         if policy is None:
             policy = (load_policy(resolve_checkpoint(cfg.init), components=comps) if cfg.init
                       else Policy.from_preset(cfg.preset, seed=cfg.seed, components=comps))
+        notes = list(cfg.notes)
+        if cfg.init_dcae and not cfg.resume:  # Sec. 3.1: CoAE starts from DC-AE (a resume reloads its own)
+            from geact_server.models.coae import CoAE
+
+            policy.coae = CoAE.from_dcae(cfg.init_dcae, policy.cfg.coae, init=cfg.dcae_transfer,
+                                         generator=torch.Generator().manual_seed(cfg.seed))
+            notes.append(f"CoAE initialized from the DC-AE at {cfg.init_dcae} ({cfg.dcae_transfer} transfer)")
         self.policy = policy.to(self.device)
         self._install_norm_stats()
         # 3. stage, samples, optimizers
         self.stage = self._build_stage()
+        self.stage.notes[:0] = notes  # into the start event of log.jsonl, and printed once
+        if self.rank == 0:
+            for note in self.stage.notes:
+                print(f"note: {note}", file=sys.stderr, flush=True)
         cache = None
         if cfg.latent_cache and cfg.stage != "coae":
             cache = LatentCache(cfg.latent_cache, self.policy.coae, self.sources)
             if self.rank == 0:
-                cache.build()
+                with _Bar("latent cache", "episodes", cfg.progress) as bar:
+                    cache.build(progress=bar.update)
             if dist.is_initialized():
                 dist.barrier()
         self.data = TrainingData(self.sources, cfg.stage, self.policy.cfg.schedule, self.policy.norm,
@@ -143,13 +188,20 @@ class Trainer:
     def _build_stage(self):
         cfg, p = self.cfg, self.policy
         if cfg.stage == "coae":
-            teachers = {}
+            teachers, notes = {}, []
             if cfg.teachers:
-                from geact_server.models.teachers import HFVisionTeacher
+                from dataclasses import replace
 
-                teachers = {n: HFVisionTeacher.from_local_dir(d, n).to(self.device) for n, d in cfg.teachers.items()}
-            return CoAEStage(p, adv_weight=cfg.adv_weight, lpips_path=cfg.lpips, teachers=teachers,
-                             disc_channels=min(32, p.cfg.coae.block_out_channels[1] * 2))
+                from geact_server.models.teachers import fit_align_heads, load_teacher
+
+                teachers = {n: load_teacher(n, d, vlm_cfg=p.cfg.vlm, device=self.device)
+                            for n, d in cfg.teachers.items()}
+                notes = fit_align_heads(p.coae, teachers)  # each head sized by its teacher's real features
+                p.cfg = replace(p.cfg, coae=p.coae.cfg)    # checkpoints then rebuild the same heads
+            stage = CoAEStage(p, adv_weight=cfg.adv_weight, lpips_path=cfg.lpips, teachers=teachers,
+                              disc_channels=min(32, p.cfg.coae.block_out_channels[1] * 2))
+            stage.notes.extend(notes)
+            return stage
         if cfg.stage == "svp":
             return STAGE_CLASSES["svp"](p, p_goal=cfg.p_goal)
         if cfg.stage == "idm":
@@ -202,7 +254,7 @@ class Trainer:
         cfg = self.cfg
         t0 = time.perf_counter()
         batch = self.next_batch()
-        lr = lr_at(self.step, cfg.lr, cfg.warmup, cfg.steps, decay_to_zero=cfg.stage == "svp")
+        lr = lr_at(self.step, cfg.lr, cfg.warmup, cfg.steps, cooldown=cfg.cooldown)
         losses = self.compute_grads(batch)
         norms = {}
         for name, opt in self.optimizers.items():
@@ -279,6 +331,8 @@ class Trainer:
                                   "step": self.step, "world": self.world, "samples": len(self.data),
                                   "notes": self.stage.notes, "config": _jsonable(asdict(cfg))}) + "\n")
         bar = _progress(cfg, self.step) if (cfg.progress and self.rank == 0) else None
+        stop = _StopRequest()
+        last_save = time.monotonic()
         try:
             while self.step < cfg.steps:
                 rec = self.train_step()
@@ -287,9 +341,16 @@ class Trainer:
                     log.flush()
                 if bar:
                     bar.update(rec)
-                if self.step % cfg.ckpt_every == 0 or self.step == cfg.steps:
+                timed = cfg.ckpt_minutes > 0 and time.monotonic() - last_save >= 60 * cfg.ckpt_minutes
+                if self.step % cfg.ckpt_every == 0 or self.step == cfg.steps or timed or stop.signal:
                     self.save()
+                    last_save = time.monotonic()
+                if stop.signal:
+                    if log:
+                        log.write(json.dumps({"event": "stopped", "signal": stop.name, "step": self.step}) + "\n")
+                    raise TrainingStopped(stop.signal, self.step)
         finally:
+            stop.restore()
             if bar:
                 bar.close()
             if log:
@@ -299,6 +360,78 @@ class Trainer:
 
 def _jsonable(d: dict) -> dict:
     return json.loads(json.dumps(d, default=str))
+
+
+class TrainingStopped(RuntimeError):
+    """SIGTERM or Ctrl-C arrived: the step in flight finished, a checkpoint was written, `--resume`
+    continues from it."""
+
+    def __init__(self, signum: int, step: int):
+        super().__init__(f"stopped by {signal.Signals(signum).name} at step {step}; checkpoint saved, "
+                         "continue with --resume")
+        self.signum, self.step = signum, step
+
+
+class _StopRequest:
+    """Turns SIGTERM/SIGINT into a flag checked between steps, so a kill never loses the work since
+    the last checkpoint (a CoAE step on a CPU can take seconds). Only the main thread can install
+    handlers; elsewhere it is a no-op."""
+
+    def __init__(self):
+        self.signal: int = 0
+        self._old: dict = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self._old[sig] = signal.signal(sig, self._handle)
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signal).name if self.signal else ""
+
+    def _handle(self, signum, _frame) -> None:
+        if self.signal:  # a second signal: stop now
+            raise KeyboardInterrupt
+        self.signal = signum
+
+    def restore(self) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old = {}
+
+
+class _Bar:
+    """A rich bar with an ETA for a (done, total) callback; one log line every ~10% when disabled
+    (progress off, or not a terminal) so a log file still shows that work is happening."""
+
+    def __init__(self, what: str, unit: str, enabled: bool = True):
+        self.what, self.unit = what, unit
+        self.live = enabled and sys.stderr.isatty()
+        self.p = self.task = None
+        self._next = 0.0
+
+    def __enter__(self) -> "_Bar":
+        if self.live:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.p = Progress(TextColumn(f"[bold]{self.what}"), BarColumn(), MofNCompleteColumn(),
+                              TextColumn(self.unit), TimeRemainingColumn())
+            self.p.start()
+        self.t0 = time.monotonic()
+        return self
+
+    def update(self, done: int, total: int) -> None:
+        if self.p is not None:
+            if self.task is None:
+                self.task = self.p.add_task(self.what, total=total)
+            self.p.update(self.task, completed=done)
+        elif done >= self._next * total or done == total:
+            self._next += 0.1
+            print(f"{self.what}: {done}/{total} {self.unit}, {time.monotonic() - self.t0:.0f} s", file=sys.stderr,
+                  flush=True)
+
+    def __exit__(self, *exc) -> None:
+        if self.p is not None:
+            self.p.stop()
 
 
 class _progress:

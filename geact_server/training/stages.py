@@ -377,8 +377,7 @@ class CotrainStage:
         with autocast():
             res = kaso_step(p.svp, p.idm, kb, self.cfg, p.cfg.meanflow, generator=self.generator)
         out = dict(res.losses)
-        out["loss"] = sum(v * w for k, w in (("svp", self.cfg.lambda_svp), ("idm", self.cfg.lambda_idm),
-                                               ("e2e", self.cfg.lambda_e2e)) for v in [out.get(k, 0.0)]) / self.cfg.micro_steps
+        out["loss"] = res.losses["loss"]  # sum_i lambda_i L_i / micro_steps (3, or 1 for e2e): what the clip sees
         out["replay_exact"] = float(res.replay_exact)
         return out
 

@@ -51,10 +51,28 @@ def test_every_preset_builds_with_64x_and_24_tokens(name):
     else:
         model = CoAE(cfg)
     n = model.num_params()
-    expected = {"paper": 691e6, "f64c128": 677e6, "small": 1.6e6, "debug": 0.41e6}[name]
+    expected = {"paper": 691e6, "f64c128": 677e6, "small": 1.6e6, "sim": 3.8e6, "debug": 0.41e6}[name]
     assert abs(n - expected) / expected < (0.01 if big else 0.03), n
     assert set(model.align_heads) == {t.name for t in cfg.teachers}
-    assert model.ae.spatial_compression_ratio == 64
+    assert model.ae.spatial_compression_ratio * cfg.space_to_depth == 64
+
+
+def test_space_to_depth_runs_the_dc_ae_at_reduced_resolution():
+    """sim: the 8x8 patches are folded into 192 channels before the DC-AE and unfolded after it, so
+    the network never sees the full-resolution frame but the frame still maps to 24 tokens."""
+    cfg = COAE_PRESETS.get("sim")
+    model = CoAE(cfg).eval()
+    assert cfg.space_to_depth == 8 and model.ae.encoder.conv_in.in_channels == 3 * 64
+    seen = []
+    hook = model.ae.encoder.register_forward_pre_hook(lambda _m, a: seen.append(tuple(a[0].shape)))
+    x = torch.rand(2, 3, 256, 384) * 2 - 1
+    with torch.no_grad():
+        recon, tokens = model(x)
+    hook.remove()
+    assert seen == [(2, 192, 32, 48)]
+    assert tokens.shape == (2, 24, 64) and recon.shape == x.shape
+    with pytest.raises(ConfigError, match="space_to_depth"):
+        CoAEConfig.from_dict({**cfg.to_dict(), "space_to_depth": 3})
 
 
 def test_paper_is_f64c128_with_512_latents():
@@ -177,9 +195,9 @@ def _tiny_dcae(latent: int, seed: int = 0) -> AutoencoderDC:
     return ae.eval()
 
 
-def test_transfer_is_exactly_function_preserving():
+def test_copy_transfer_is_exactly_function_preserving():
     src = _tiny_dcae(8)                      # C_last 128: group 16 -> 4, as 2048: 128 -> 512 in the paper
-    dst = expand_latent_channels(src, 32).eval()
+    dst = expand_latent_channels(src, 32, init="copy").eval()
     changed = {k for k, v in src.state_dict().items() if v.shape != dst.state_dict()[k].shape}
     assert changed == set(LATENT_DEPENDENT_KEYS)
     assert dst.encoder.out_shortcut_average_group_size == 4 and dst.decoder.in_shortcut_repeats == 4
@@ -201,7 +219,7 @@ def test_transfer_is_exactly_function_preserving():
 
 def test_transfer_perturb_breaks_the_symmetry():
     src = _tiny_dcae(8)
-    dst = expand_latent_channels(src, 32, perturb=1e-2, generator=torch.Generator().manual_seed(0)).eval()
+    dst = expand_latent_channels(src, 32, init="copy", perturb=1e-2, generator=torch.Generator().manual_seed(0)).eval()
     x = torch.rand(1, 3, 64, 64) * 2 - 1
     with torch.no_grad():
         z = dst.encode(x).latent.unflatten(1, (8, 4))          # [B, old, k, h, w]
@@ -216,7 +234,7 @@ def test_save_load_dcae_and_coae_from_dcae(tmp_path):
     with torch.no_grad():
         z_old = src.encode(x).latent
         torch.testing.assert_close(loaded.encode(x).latent, z_old)
-        coae = CoAE.from_dcae(tmp_path / "dcae", COAE_PRESETS.get("small")).eval()
+        coae = CoAE.from_dcae(tmp_path / "dcae", COAE_PRESETS.get("small"), init="copy").eval()
         tokens = coae.encode(x)
         torch.testing.assert_close(tokens, z_old.repeat_interleave(4, dim=1).flatten(2).transpose(1, 2),
                                    atol=1e-5, rtol=1e-5)

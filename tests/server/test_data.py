@@ -13,6 +13,7 @@ from geact_proto.dataset import DatasetError, Episode, LeRobotWriter, Segment
 from geact_server.data import (LatentCache, NoUsableSamples, ResumableSampler, SampleConfig, TrainingData,
                                clip_end, compute_norm_stats, open_sources, sample_indices)
 from geact_server.data.dataset import resize_frames
+from geact_server.data.stats import ACTION_STD_FLOOR, CONSTANT_ACTION_STD, STATE_STD_FLOOR
 from geact_server.presets import get_preset
 from geact_server.schedule import ScheduleConfig
 
@@ -65,6 +66,17 @@ def test_clip_end_and_eq6_indices():
     assert clip_end(20, 80, [Segment(0, 80, "a")], 0, rng, SampleConfig(jitter=3, p_extend=0.0), SCHED) <= 59
 
 
+def test_std_floors_keep_low_variance_joints_sane():
+    from geact_server.data.stats import _mean_std
+
+    a = np.zeros((100, 3))
+    a[:, 1] = np.linspace(0, 1e-3, 100)  # barely moves: std floored
+    a[:, 2] = np.linspace(-1, 1, 100)  # moves: its own std
+    mean, std = _mean_std([a], 3, ACTION_STD_FLOOR, CONSTANT_ACTION_STD)
+    assert std[0] == CONSTANT_ACTION_STD and std[1] == ACTION_STD_FLOOR
+    assert abs(float(std[2]) - a[:, 2].std()) < 1e-6 and (std[3:] == 1).all()
+
+
 def test_sample_frames_actions_and_stats(ds):
     cfg = get_preset("debug")
     src = open_sources([ds])
@@ -73,8 +85,12 @@ def test_sample_frames_actions_and_stats(ds):
     acts = np.concatenate([d.action(e) for e in range(len(d))]).astype(np.float64)
     st = norm["aloha"]
     assert np.allclose(st.action_mean[:14].numpy(), acts.mean(0), atol=1e-5)
-    assert np.allclose(st.action_std[:13].numpy(), acts.std(0)[:13], atol=1e-5)
-    assert st.action_std[13] == 1 and st.state_std[13] == 1  # constant joint
+    assert np.allclose(st.action_std[:13].numpy(), np.maximum(acts.std(0)[:13], ACTION_STD_FLOOR), atol=1e-5)
+    # a constant joint is held exactly: whatever the model outputs moves it by at most 1e-4 per unit,
+    # and its state is scaled by the floor (sensor noise must not become a huge normalized input)
+    assert st.action_std[13] == CONSTANT_ACTION_STD and st.state_std[13] == STATE_STD_FLOOR
+    out = st.denormalize_actions(torch.full((32,), 3.0))
+    assert abs(float(out[13] - st.action_mean[13])) <= 3e-4
     assert (st.action_mean[14:] == 0).all() and (st.action_std[14:] == 1).all()  # padding
     data = TrainingData(src, "cotrain", cfg.schedule, norm, cfg.embodiments, seed=3,
                         cfg=SampleConfig(jitter=0, p_extend=0.0))

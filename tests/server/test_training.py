@@ -102,3 +102,68 @@ def test_train_cli(ds, tmp_path):
     (bad / "meta" / "info.json").write_text("{not json")
     r = runner.invoke(app, ["train", "svp", "--preset", "debug", "--data", str(bad), "--out", str(tmp_path / "o2")])
     assert r.exit_code == 2 and "info.json" in r.output and not (tmp_path / "o2").exists()
+
+
+def test_sigterm_saves_then_resume_continues(ds, cache, tmp_path):
+    """A kill between checkpoints loses nothing: the step in flight finishes, a checkpoint is
+    written, TrainingStopped names --resume, and the resumed run ends where an unbroken one does."""
+    import os
+    import signal
+
+    from geact_server.training.loop import TrainingStopped
+
+    cfg = _cfg(ds, tmp_path / "run", "idm", steps=6, ckpt_every=1000, ckpt_minutes=0, latent_cache=cache)
+    tr = Trainer(cfg)
+    step = tr.train_step
+
+    def killed_after_two():
+        rec = step()
+        if tr.step == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return rec
+
+    tr.train_step = killed_after_two
+    with pytest.raises(TrainingStopped, match="--resume") as e:
+        tr.run()
+    assert e.value.step == 2 and e.value.signum == signal.SIGTERM
+    assert json.loads((tmp_path / "run" / "latest.json").read_text())["step"] == 2
+    assert signal.getsignal(signal.SIGTERM) is not tr  # handlers restored
+    events = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert {"event": "stopped", "signal": "SIGTERM", "step": 2} in events
+    resumed = Trainer(_cfg(ds, tmp_path / "run", "idm", steps=6, ckpt_every=1000, ckpt_minutes=0,
+                           latent_cache=cache, resume=True))
+    assert resumed.step == 2
+    resumed.run()
+    assert json.loads((tmp_path / "run" / "latest.json").read_text())["step"] == 6
+
+
+def test_checkpoints_also_come_on_wall_time(ds, cache, tmp_path, monkeypatch):
+    """ckpt_minutes: a checkpoint every M minutes even when ckpt_every steps are far off."""
+    import geact_server.training.loop as loop
+
+    clock = iter(range(0, 10_000, 100))  # each monotonic() call: +100 s
+    monkeypatch.setattr(loop.time, "monotonic", lambda: float(next(clock)))
+    cfg = _cfg(ds, tmp_path / "run", "idm", steps=3, ckpt_every=1000, ckpt_minutes=1.0, latent_cache=cache,
+               keep_checkpoints=10)
+    Trainer(cfg).run()
+    saved = sorted(p.name for p in (tmp_path / "run" / "checkpoints").glob("step-*"))
+    assert saved == ["step-0000001", "step-0000002", "step-0000003"]
+
+
+def test_latent_cache_build_resumes_and_reports(ds, tmp_path):
+    from geact_server.data import LatentCache, open_sources
+    from geact_server.policy import Policy
+
+    policy = Policy.from_preset("debug", components=("coae",))
+    src = open_sources([str(ds)])
+    cache = LatentCache(tmp_path / "c", policy.coae, src)
+    calls = []
+    cache.build(progress=lambda d, t: calls.append((d, t)))
+    assert calls == [(1, 1)] and cache.is_complete()
+    ep = next(cache.dir.glob("*/ep*.safetensors"))
+    before = ep.stat().st_mtime_ns
+    (cache.dir / "meta.json").unlink()  # as if killed before the end: whole episode files are kept
+    again = LatentCache(tmp_path / "c", policy.coae, src)
+    again.build()
+    assert ep.stat().st_mtime_ns == before and again.is_complete()
+    assert not list(cache.dir.glob("*/*.tmp"))
