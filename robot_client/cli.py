@@ -8,6 +8,8 @@ from typing import Optional
 
 import typer
 
+from robot_client.seeds import RECORD_SEED_BASE
+
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Simulated ALOHA robot for the GE-Act server (MuJoCo, 3 views at 256x384, 30 Hz).")
 
@@ -118,7 +120,9 @@ def stress(scenario: str = typer.Option(..., help="target-switch | arm-switch | 
 @app.command()
 def record(task: str = typer.Option(..., "--task", help="a name from `robot_client tasks`"),
            episodes: int = typer.Option(10, min=1), out: str = typer.Option(..., help="new dataset folder"),
-           seed: int = typer.Option(0), ood: Optional[str] = typer.Option(None),
+           seed: int = typer.Option(RECORD_SEED_BASE, help="first seed; demonstrations use seeds >= "
+                                    "RECORD_SEED_BASE, evaluation the ones below"),
+           ood: Optional[str] = typer.Option(None),
            keep_failures: bool = typer.Option(False, help="also keep episodes the expert failed"),
            lossless: bool = typer.Option(False, help="lossless video (bit-exact frames, larger files)"),
            as_json: bool = typer.Option(False, "--json")) -> None:
@@ -131,15 +135,73 @@ def record(task: str = typer.Option(..., "--task", help="a name from `robot_clie
         get_task(task)
     except KeyError as e:
         raise typer.BadParameter(str(e).strip("'\""), param_hint="--task") from None
-    with Progress(transient=True) as prog:
+    import sys
+    import time
+
+    t0, done = time.monotonic(), [0]
+
+    def line() -> None:  # not a terminal (a log file, CI): one line per kept episode instead of a bar
+        done[0] += 1
+        print(f"record {task}: {done[0]}/{episodes} episodes, {time.monotonic() - t0:.0f} s", file=sys.stderr,
+              flush=True)
+
+    with Progress(transient=True, disable=not sys.stderr.isatty()) as prog:
         bar = prog.add_task(f"record {task}", total=episodes)
         summary = run_record(task, episodes, out, seed, _ood(ood), only_success=not keep_failures,
-                             lossless=lossless, progress=lambda: prog.advance(bar))
+                             lossless=lossless,
+                             progress=(lambda: prog.advance(bar)) if sys.stderr.isatty() else line)
     if as_json:
         print(json.dumps(summary))
     else:
         print(f"wrote {len(summary['episodes'])} episodes ({sum(e['steps'] for e in summary['episodes'])} frames) "
               f"of {task} to {summary['out']} ({summary['attempts']} attempts)")
+
+
+@app.command("eval")
+def eval_(suite: str = typer.Option(..., help="pick | place | push | pass | grounding | ood | stress | all"),
+          server: Optional[str] = typer.Option(None, help="gateway URL (HTTP POST /act); or --zenoh"),
+          zenoh: Optional[str] = typer.Option(None, help="Zenoh endpoint of the gateway; or --server"),
+          episodes: int = typer.Option(10, min=1, help="episodes per task (seeds S .. S+N-1)"),
+          seed: int = typer.Option(0, help=f"first episode seed S; S+N-1 must be < {RECORD_SEED_BASE}"),
+          out: str = typer.Option(..., help="folder for results.json, results.md, results.png"),
+          only: list[str] = typer.Option([], "--task", help="only this task / scenario of the suite (repeatable)"),
+          as_json: bool = typer.Option(False, "--json", help="also print results.json to stdout"),
+          async_mode: bool = typer.Option(False, "--async", help="prefetch the next chunk and blend the overlap"),
+          execute_n: Optional[int] = typer.Option(None, help="override the chunk's execute_n"),
+          timeout: float = typer.Option(10.0, help="seconds per policy call"),
+          token: Optional[str] = typer.Option(None, envvar="GEACT_API_TOKEN")) -> None:
+    """Evaluate a remote GE-Act server on a fixed suite: success rate with 95% Wilson intervals, Follow
+    Score, steps and call latency per task; writes results.json (schema geact-eval/1), results.md,
+    results.png into --out. Exit status 2 when any episode ended with an error."""
+    import sys
+    from pathlib import Path
+
+    from robot_client.control.loop import LoopConfig
+    from robot_client.eval import report
+    from robot_client.eval.progress import EvalProgress
+    from robot_client.eval.run import EvalConfig, run_suite
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    try:
+        cfg = EvalConfig(suite=suite, server=server, zenoh=zenoh, episodes=episodes, seed=seed, tasks=tuple(only),
+                         loop=LoopConfig(async_mode=async_mode, execute_n=execute_n), timeout_s=timeout, token=token)
+        cfg.cases()
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from None
+    try:  # before the run, so a bad --out never costs a finished evaluation
+        Path(out).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise typer.BadParameter(f"expected a folder (created if missing), got {out!r}: {e.strerror}",
+                                 param_hint="--out") from None
+    with EvalProgress(sys.stderr) as progress:
+        doc = run_suite(cfg, progress)
+    paths = report.write(doc, out)
+    if as_json:
+        print(json.dumps(doc))
+    else:
+        print(report.markdown(doc))
+    print("wrote " + ", ".join(str(p) for p in paths), file=sys.stderr)
+    if any(r["errors"] for r in doc["tasks"]):
+        raise typer.Exit(2)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geact_proto import CONTROL_HZ, IMAGE_SIZE, get_embodiment
+from geact_proto import CONTROL_HZ, DENSE_ACTIONS, IMAGE_SIZE, SPARSE_ACTIONS, get_embodiment
 from geact_proto.dataset import Episode as DatasetEpisode
 from geact_proto.dataset import LeRobotWriter, Segment
 
@@ -47,8 +47,15 @@ class _Recorder:
                               segments=[Segment(0, t, instruction)])
 
 
+# After success the arm holds still for one whole action chunk (52 dense + 2 sparse frames), so
+# every state of a demonstration, the last ones included, starts a training sample with a full
+# eq. 6 horizon (samples need f0 + H + N_s frames), and the policy learns to hold once done
+# instead of being asked about states it never saw.
+HOLD_AFTER = DENSE_ACTIONS + SPARSE_ACTIONS
+
+
 def record(task: str, episodes: int, out: str | Path, seed: int = 0, ood: OOD = OOD(),
-           only_success: bool = True, lossless: bool = False, progress=None) -> dict:
+           only_success: bool = True, lossless: bool = False, progress=None, hold_after: int = HOLD_AFTER) -> dict:
     spec = get_embodiment("aloha")
     kept, tried = [], 0
     with LeRobotWriter(out, fps=CONTROL_HZ, views=VIEWS, image_size=IMAGE_SIZE, state_names=list(spec.joint_names),
@@ -63,6 +70,11 @@ def record(task: str, episodes: int, out: str | Path, seed: int = 0, ood: OOD = 
                            LoopConfig(), hook=rec)
             try:
                 res = loop.run(ep)
+                if res.success or not only_success:
+                    hold = env.last_action.copy()
+                    for _ in range(hold_after):
+                        env.step(hold)
+                        rec(env, ep.instruction)
             finally:
                 loop.close()
                 env.close()

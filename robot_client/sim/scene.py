@@ -33,6 +33,14 @@ TABLE_TOP_Z = 0.0
 TABLE_CENTRE = (0.0, 0.6)
 TABLE_HALF = (0.8, 0.5)
 
+# The head camera frames the workspace the way a real ALOHA's high camera does: above the table,
+# slightly in front of the arms, looking down at the reach region. The earlier framing (0.8 m up,
+# 78 degrees) showed the whole table, and a 4 cm cube covered ~8x8 of 256x384 pixels, a sliver of
+# one 64x64-pixel CoAE token; here it covers ~16x16 and both grippers stay in view at home.
+TOP_CAMERA_POS = (0.0, 0.34, 0.72)
+TOP_CAMERA_TARGET = (0.0, 0.5)
+TOP_CAMERA_FOVY = 52.0
+
 Shape = Literal["box", "cylinder", "sphere"]
 
 
@@ -182,8 +190,9 @@ def scene_xml(spec: SceneSpec) -> str:
   <worldbody>
     {_lights_xml(spec.lighting)}
     {table_geom}
-    <camera name="top" pos="0 0.6 0.8" fovy="78" mode="targetbody" target="table_centre"/>
-    <body name="table_centre" pos="{TABLE_CENTRE[0]} {TABLE_CENTRE[1]} 0"/>
+    <camera name="top" pos="{TOP_CAMERA_POS[0]} {TOP_CAMERA_POS[1]} {TOP_CAMERA_POS[2]}" fovy="{TOP_CAMERA_FOVY}"
+            mode="targetbody" target="top_target"/>
+    <body name="top_target" pos="{TOP_CAMERA_TARGET[0]} {TOP_CAMERA_TARGET[1]} 0"/>
     <include file="{assets / 'vx300s_left.xml'}"/>
     <include file="{assets / 'vx300s_right.xml'}"/>
     {"".join(_object_xml(o) for o in spec.objects)}

@@ -1,0 +1,102 @@
+"""Runs a suite over the remote policy path and returns the results.json document.
+
+Every episode goes through the functions `simulate --policy remote` and `stress --policy remote`
+use (control.run.run_episode, stress.harness.run_trial) with one shared client, so an eval number
+and a simulate number for the same task and seed are the same measurement.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Optional, Protocol
+
+from robot_client.control.loop import LoopConfig
+from robot_client.control.metrics import EpisodeResult
+from robot_client.control.run import RunConfig, policy_client, run_episode
+from robot_client.eval import report
+from robot_client.eval.suites import SUITES, Case, select, suite_cases
+from robot_client.seeds import eval_seeds
+from robot_client.stress.harness import run_trial
+
+log = logging.getLogger("robot_client")
+
+
+class Progress(Protocol):
+    def start(self, case: Case, total: int) -> None: ...
+
+    def episode(self, case: Case, result: EpisodeResult) -> None: ...
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    suite: str
+    server: Optional[str] = None  # gateway URL (HTTP POST /act) ...
+    zenoh: Optional[str] = None  # ... or its Zenoh endpoint: exactly one of the two
+    episodes: int = 10
+    seed: int = 0
+    tasks: tuple[str, ...] = ()  # only these tasks / scenarios of the suite (empty: all)
+    loop: LoopConfig = LoopConfig()
+    timeout_s: float = 10.0
+    token: Optional[str] = None
+
+    def __post_init__(self) -> None:
+        if self.suite not in SUITES:
+            raise ValueError(f"--suite: expected one of {list(SUITES)}, got {self.suite!r}")
+        if bool(self.server) == bool(self.zenoh):
+            got = "both" if self.server else "neither"
+            raise ValueError(f"--server/--zenoh: expected exactly one (a gateway URL or a Zenoh endpoint), got {got}")
+        eval_seeds(self.seed, self.episodes)  # refuses recording seeds before anything runs
+
+    @property
+    def seeds(self) -> list[int]:
+        return eval_seeds(self.seed, self.episodes)
+
+    def cases(self) -> list[Case]:
+        return select(suite_cases(self.suite), self.tasks)
+
+
+def _episode(cfg: EvalConfig, case: Case, seed: int, client) -> EpisodeResult:
+    try:
+        if case.kind == "stress":
+            return run_trial(case.target, seed, policy="remote", client=client, loop_cfg=cfg.loop, ood=case.ood_spec())
+        rc = RunConfig(task=case.target, policy="remote", server=cfg.server or "", zenoh=cfg.zenoh, seed=seed,
+                       loop=cfg.loop, ood=case.ood_spec(), timeout_s=cfg.timeout_s, token=cfg.token)
+        return run_episode(rc, seed, client)
+    except Exception as e:  # one broken episode is a recorded error, not a lost evaluation
+        log.warning("%s seed %d: %s: %s", case.name, seed, type(e).__name__, e)
+        return EpisodeResult(case.target, seed, "", False, False, 0, error=f"{type(e).__name__}: {e}")
+
+
+def _model(client) -> Optional[str]:
+    """The server's model name for the report (HTTP /metadata); None when it cannot say."""
+    try:
+        return client.metadata().model if hasattr(client, "metadata") else None
+    except Exception:
+        return None
+
+
+def run_suite(cfg: EvalConfig, progress: Optional[Progress] = None, client=None) -> dict:
+    """Run every case of the suite on cfg.seeds; returns the results.json document (report.py)."""
+    cases, seeds = cfg.cases(), cfg.seeds
+    own = client is None
+    if own:
+        client = policy_client(cfg.server, cfg.zenoh, cfg.timeout_s, cfg.token, cfg.loop.robot_id)
+    t0, started = time.monotonic(), time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    rows = []
+    try:
+        model = _model(client)
+        for case in cases:
+            if progress:
+                progress.start(case, len(seeds))
+            results = []
+            for s in seeds:
+                results.append(_episode(cfg, case, s, client))
+                if progress:
+                    progress.episode(case, results[-1])
+            rows.append(report.case_record(case, results))
+    finally:
+        if own:
+            client.close()
+    return report.document(cfg, rows, model=model, started=started, wall_s=time.monotonic() - t0)
