@@ -86,6 +86,20 @@ def save_policy(policy, directory: str | Path, dtype: torch.dtype | None = None)
     return out
 
 
+# The checkpoint that ships with the repository (trained by `geact recipe sim`, docs/recipe.md):
+# what `geact serve` and `make demo` serve when given neither --preset nor --checkpoint.
+SHIPPED_DIR = Path(__file__).resolve().parents[1] / "checkpoints"
+SHIPPED_NAME = "sim"
+
+
+def shipped_checkpoint(root: Path = SHIPPED_DIR) -> Path | None:
+    """checkpoints/sim when present, else the newest checkpoint under checkpoints/, else None."""
+    if (root / SHIPPED_NAME / "manifest.json").is_file():
+        return root / SHIPPED_NAME
+    found = sorted(root.glob("*/manifest.json"), key=lambda p: p.stat().st_mtime, reverse=True)
+    return found[0].parent if found else None
+
+
 def read_manifest(directory: str | Path) -> dict:
     path = Path(directory) / "manifest.json"
     if not path.is_file():

@@ -24,7 +24,10 @@ def _register_subcommands() -> None:
     from geact_server.training.cli import register as register_train
     from services.cli import register as register_services
 
+    from recipes.cli import register as register_recipe
+
     register_train(app)
+    register_recipe(app)
     register_toy(app)
     register_services(app)
 

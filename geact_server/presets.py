@@ -89,6 +89,9 @@ PRESETS.register("sim", _build(
     "sim", VLM_PRESETS.get("small"), COAE_PRESETS.get("sim"),
     svp=dict(width=128, heads=4, shared_blocks=3, head_blocks=1, gate_hidden=64, freq_dim=64, null_text_tokens=4),
     idm=dict(width=128, heads=4, blocks=4, freq_dim=64)))
+# The planner ablation: sim with an IDM that never sees the predicted future (current latents only).
+PRESETS.register("sim-action-only", dataclasses.replace(
+    PRESETS.get("sim"), name="sim-action-only", idm=dataclasses.replace(PRESETS.get("sim").idm, sees_future=False)))
 PRESETS.register("debug", _build(
     "debug", VLM_PRESETS.get("debug"), COAE_PRESETS.get("debug"),
     svp=dict(width=32, heads=2, shared_blocks=2, head_blocks=1, gate_hidden=16, freq_dim=32, null_text_tokens=2),

@@ -51,6 +51,9 @@ def simulate(task: str = typer.Option(..., "--task", help="a name from `robot_cl
              policy: str = typer.Option("scripted", help="scripted | remote"),
              server: str = typer.Option("http://127.0.0.1:8000", help="gateway URL for --policy remote"),
              zenoh: Optional[str] = typer.Option(None, help="Zenoh endpoint of the gateway (instead of HTTP)"),
+             openpi: Optional[str] = typer.Option(None, help="HOST:PORT of an openpi websocket (the gateway's "
+                                                  "--openpi-port): drive the robot through openpi-client's "
+                                                  "WebsocketClientPolicy; implies --policy remote"),
              episodes: int = typer.Option(1, min=1), seed: int = typer.Option(0),
              video: Optional[str] = typer.Option(None, help="write an MP4 of the three views here"),
              as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
@@ -68,7 +71,10 @@ def simulate(task: str = typer.Option(..., "--task", help="a name from `robot_cl
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     try:
         get_task(task)
-        cfg = RunConfig(task=task, policy=policy, server=server, zenoh=zenoh, episodes=episodes, seed=seed, video=video,
+        if openpi is not None and policy == "scripted":
+            policy = "remote"
+        cfg = RunConfig(task=task, policy=policy, server=server, zenoh=zenoh, openpi=openpi, episodes=episodes,
+                        seed=seed, video=video,
                         loop=LoopConfig(async_mode=async_mode, execute_n=execute_n), ood=_ood(ood),
                         timeout_s=timeout, token=token, render=not headless, return_future=future)
     except (KeyError, ValueError) as e:

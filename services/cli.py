@@ -22,8 +22,17 @@ KINDS = list(WORKER_STAGES)
 
 
 def _source(preset: Optional[str], checkpoint: Optional[Path]) -> tuple[Optional[str], Optional[str]]:
-    if (preset is None) == (checkpoint is None):
-        raise typer.BadParameter("give exactly one of --preset or --checkpoint", param_hint="--preset/--checkpoint")
+    """--checkpoint DIR, or --preset NAME (random weights), or neither: the shipped checkpoint."""
+    if preset is not None and checkpoint is not None:
+        raise typer.BadParameter("give one of --preset or --checkpoint, not both", param_hint="--preset/--checkpoint")
+    if preset is None and checkpoint is None:
+        from geact_server.checkpoint import SHIPPED_DIR, shipped_checkpoint
+
+        checkpoint = shipped_checkpoint()
+        if checkpoint is None:
+            raise typer.BadParameter(f"no checkpoint under {SHIPPED_DIR} to serve by default: give --checkpoint DIR, "
+                                     "or --preset NAME for random weights", param_hint="--preset/--checkpoint")
+        print(f"serving the shipped checkpoint {checkpoint}", file=sys.stderr, flush=True)
     if preset is not None:
         from geact_server.presets import PRESETS
         from geact_server.registry import UnknownNameError
@@ -40,8 +49,8 @@ def _logging(level: str) -> None:
 
 
 def serve(
-    preset: Optional[str] = typer.Option(None, help="preset with random weights (debug, small, paper)"),
-    checkpoint: Optional[Path] = typer.Option(None, help="checkpoint directory"),
+    preset: Optional[str] = typer.Option(None, help="preset with RANDOM weights (debug, small, sim, paper)"),
+    checkpoint: Optional[Path] = typer.Option(None, help="checkpoint directory (default: the shipped checkpoints/sim)"),
     http_host: str = typer.Option("127.0.0.1", help="HTTP bind address (loopback by default)"),
     http_port: int = typer.Option(8000, help="HTTP port"),
     zenoh_listen: str = typer.Option(DEFAULT_ENDPOINT, help="Zenoh endpoint the gateway listens on"),
@@ -52,6 +61,8 @@ def serve(
     stage_timeout: float = typer.Option(10.0, min=0.1, help="seconds per stage hop before 503"),
     ready_timeout: float = typer.Option(180.0, help="seconds to wait for /readyz"),
     state_file: Optional[str] = typer.Option(None, help="write the children's pids here (JSON)"),
+    openpi_port: Optional[int] = typer.Option(None, min=0, max=65535,
+                                              help="also serve openpi clients (websocket) on this port; off unless given"),
 ) -> None:
     """Start the gateway and every worker as separate processes; stop them all on Ctrl-C/SIGTERM."""
     from services.launcher import ServeSettings, parse_replicas, run_stack
@@ -64,7 +75,8 @@ def serve(
     raise typer.Exit(run_stack(ServeSettings(
         preset=preset, checkpoint=ckpt, http_host=http_host, http_port=http_port, zenoh_listen=zenoh_listen,
         replicas=reps, torch_threads=torch_threads, max_batch=max_batch, max_wait_ms=max_wait_ms,
-        stage_timeout_s=stage_timeout, ready_timeout_s=ready_timeout, state_file=state_file)))
+        stage_timeout_s=stage_timeout, ready_timeout_s=ready_timeout, state_file=state_file,
+        openpi_port=openpi_port)))
 
 
 def worker(
@@ -113,6 +125,9 @@ def gateway(
     max_body_mb: float = typer.Option(32.0, help="request body cap (413 above)"),
     model_name: Optional[str] = typer.Option(None, help="model name until a worker reports one"),
     log_level: str = typer.Option("info"),
+    openpi_port: Optional[int] = typer.Option(None, min=0, max=65535,
+                                              help="also serve openpi clients (websocket, on --http-host) on this "
+                                                   "port; off unless given"),
 ) -> None:
     """Serve the HTTP API and Zenoh-native observations. Reads GEACT_API_TOKEN (bearer token)."""
     import uvicorn
@@ -125,7 +140,13 @@ def gateway(
         zenoh=ZenohSettings.from_strings(listen=zenoh_listen, connect=connect, mode=mode),
         timeouts=StageTimeouts.uniform(stage_timeout), api_token=GatewaySettings.token_from_env(),
         max_body_bytes=int(max_body_mb * 1024 * 1024), model_name=model_name)
-    uvicorn.run(create_app(settings), host=http_host, port=http_port, log_level=log_level, access_log=False)
+    openpi = None
+    if openpi_port is not None:
+        from services.gateway.openpi import OpenpiSettings
+
+        openpi = OpenpiSettings(port=openpi_port, host=http_host)
+    uvicorn.run(create_app(settings, openpi=openpi), host=http_host, port=http_port, log_level=log_level,
+                access_log=False)
 
 
 def register(app: typer.Typer) -> None:

@@ -51,6 +51,7 @@ class ServeSettings:
     ready_timeout_s: float = 180.0
     grace_s: float = 5.0
     state_file: Optional[str] = None  # JSON with the children's pids (tests, tooling)
+    openpi_port: Optional[int] = None  # the gateway also serves openpi clients (websocket) here
 
     def __post_init__(self) -> None:
         if (self.preset is None) == (self.checkpoint is None):
@@ -80,7 +81,8 @@ class Stack:
         src = ["--preset", s.preset] if s.preset else ["--checkpoint", s.checkpoint]
         self._spawn("gateway", ["gateway", "--zenoh-listen", s.zenoh_listen, "--http-host", s.http_host,
                                 "--http-port", str(s.http_port), "--stage-timeout", str(s.stage_timeout_s),
-                                "--model-name", f"geact-{s.preset}" if s.preset else "geact"])
+                                "--model-name", f"geact-{s.preset}" if s.preset else "geact",
+                                *(["--openpi-port", str(s.openpi_port)] if s.openpi_port is not None else [])])
         for kind, n in s.replicas.items():
             for i in range(n):
                 self._spawn(f"{kind}-{i}", ["worker", kind, "--connect", s.zenoh_listen, *src,
@@ -145,6 +147,8 @@ def run_stack(s: ServeSettings) -> int:
             return 0
         src = f"preset '{s.preset}' (RANDOM weights)" if s.preset else f"checkpoint {s.checkpoint}"
         print(f"geact serve: ready at {stack.url} ({src}); docs at {stack.url}/docs", flush=True)
+        if s.openpi_port is not None:
+            print(f"geact serve: openpi clients: ws://{s.http_host}:{s.openpi_port}", flush=True)
         print(f"geact serve: actions are published on {ACTION_KEY_TEMPLATE}, observations accepted on "
               f"{OBSERVATION_KEY_TEMPLATE} (Zenoh {s.zenoh_listen})", flush=True)
         while not stop.wait(0.5):

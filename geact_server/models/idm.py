@@ -32,6 +32,9 @@ class IDMConfig:
     num_embodiments: int = 8
     mlp_ratio: float = 4.0
     freq_dim: int = 256
+    # False: the action-only ablation (docs/results.md, "Does the planner pay?"): the same network,
+    # but the predicted-future latents are replaced by zeros, so actions come from the current frame.
+    sees_future: bool = True
 
     def __post_init__(self) -> None:
         o = "IDMConfig"
@@ -82,6 +85,8 @@ class IDM(nn.Module):
     def visual_context(self, current: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
         """current [B, V, 1, N, C], future [B, V, 6, N, C] -> [B, V*7*N, C]."""
         cfg = self.cfg
+        if not cfg.sees_future:
+            future = torch.zeros_like(future)
         z = torch.cat([current, future], dim=2)
         if tuple(z.shape[1:]) != (cfg.views, cfg.frames, cfg.tokens_per_frame, cfg.latent_channels):
             raise ValueError(f"IDM: visual latents expected [B, {cfg.views}, {cfg.frames}, "

@@ -38,6 +38,8 @@ def register(app: typer.Typer) -> None:
               log_every: int = typer.Option(10, min=1), ckpt_every: int = typer.Option(500, min=1),
               ckpt_minutes: float = typer.Option(5.0, min=0, help="also checkpoint every M minutes of wall time"),
               adv_weight: float = typer.Option(0.1, min=0, help="coae: adversarial (PatchGAN) weight; 0 = off"),
+              colour_weight: float = typer.Option(0.0, min=0, help="coae: saturation-weighted reconstruction term"),
+              latent_stats_samples: int = typer.Option(256, min=1, help="coae: rows encoded for the latent statistics"),
               embodiment: Optional[str] = typer.Option(None, help="overrides info.json robot_type"),
               latent_cache: Optional[str] = typer.Option(None, help="folder of CoAE-encoded latents"),
               lpips: Optional[str] = typer.Option(None, help="coae: local LPIPS weights folder"),
@@ -66,7 +68,8 @@ def register(app: typer.Typer) -> None:
                               batch=batch, lr=lr, warmup=warmup, cooldown=cooldown, bf16=bf16, seed=seed,
                               variant=variant, init_dcae=init_dcae, dcae_transfer=dcae_transfer,
                               log_every=log_every, ckpt_every=ckpt_every, ckpt_minutes=ckpt_minutes,
-                              adv_weight=adv_weight, resume=resume, zero1=zero1,
+                              adv_weight=adv_weight, colour_weight=colour_weight,
+                              latent_stats_samples=latent_stats_samples, resume=resume, zero1=zero1,
                               embodiment=embodiment, latent_cache=latent_cache, lpips=lpips,
                               teachers=_teachers(teacher), workers=workers, keep_decoded=keep_decoded,
                               progress=progress)

@@ -69,6 +69,7 @@ class TrainConfig:
     teachers: dict = field(default_factory=dict)  # name -> local dir (coae alignment)
     p_goal: float = 0.05
     adv_weight: float = 0.1
+    colour_weight: float = 0.0  # coae: saturation-weighted reconstruction term (stages.colour_saliency)
     workers: int = 0
     keep_decoded: int = 0
     keep_checkpoints: int = 3
@@ -199,6 +200,7 @@ class Trainer:
                 notes = fit_align_heads(p.coae, teachers)  # each head sized by its teacher's real features
                 p.cfg = replace(p.cfg, coae=p.coae.cfg)    # checkpoints then rebuild the same heads
             stage = CoAEStage(p, adv_weight=cfg.adv_weight, lpips_path=cfg.lpips, teachers=teachers,
+                              colour_weight=cfg.colour_weight,
                               disc_channels=min(32, p.cfg.coae.block_out_channels[1] * 2))
             stage.notes.extend(notes)
             return stage

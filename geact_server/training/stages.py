@@ -105,13 +105,14 @@ class CoAEStage:
 
     def __init__(self, policy, lr_scale: float = 1.0, adv_weight: float = 0.1, adv_start: int = 0,
                  lpips_path: Optional[str] = None, lpips_weight: float = 1.0, teachers: Optional[dict] = None,
-                 disc_channels: int = 32):
+                 disc_channels: int = 32, colour_weight: float = 0.0):
         self.policy, self.coae = policy, policy.coae
         self.coae.requires_grad_(True)
         self.coae.latent_mean.requires_grad_(False)
         self.coae.latent_std.requires_grad_(False)
         self.disc = PatchDiscriminator(disc_channels).to(self.coae.latent_mean.device)
         self.adv_weight, self.adv_start = adv_weight, adv_start
+        self.colour_weight = colour_weight
         self.lpips, self.lpips_weight = load_lpips(lpips_path), lpips_weight
         self.notes = [] if self.lpips is not None else ["LPIPS disabled (no --lpips local weights given)"]
         self.teachers = dict(teachers or {})
@@ -138,6 +139,10 @@ class CoAEStage:
             mse = F.mse_loss(recon.float(), images)
             loss = mse
             out = {"mse": mse}
+            if self.colour_weight > 0:
+                w = colour_saliency(images)                                   # [B, 1, H, W]
+                wmse = ((recon.float() - images) ** 2 * w).mean() / w.mean()
+                loss, out["colour_mse"] = loss + self.colour_weight * wmse, wmse
             if self.lpips is not None:
                 lp = self.lpips(recon.float(), images).mean()
                 loss, out["lpips"] = loss + self.lpips_weight * lp, lp
@@ -161,6 +166,18 @@ class CoAEStage:
         self.step_idx += 1
         out["loss"] = loss
         return {k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in out.items()}
+
+
+def colour_saliency(images: torch.Tensor) -> torch.Tensor:
+    """Per-pixel saturation (max - min over RGB, in [0, 1]) of images in [-1, 1]: [B, 1, H, W].
+
+    The paper's CoAE learns what control needs through its alignment teachers (eq. 2), whose
+    weights cannot be loaded here. On the simulated table the task-relevant objects are the only
+    saturated pixels (grey arms, grey table), and a 4 cm cube is ~0.3% of a frame: plain MSE
+    renders them last. A reconstruction term weighted by saturation (`--colour-weight`) is the sim
+    recipe's stand-in, named for what it is (docs/recipe.md)."""
+    x = (images.float() + 1) / 2
+    return (x.amax(1, keepdim=True) - x.amin(1, keepdim=True)).clamp_min(0.0).detach()
 
 
 @torch.no_grad()

@@ -30,6 +30,9 @@ class Embodiment:
     views: tuple[str, ...]
     joint_names: tuple[str, ...]
     description: str = ""
+    # Other stacks' camera names for our view slots, (alias, view) pairs: e.g. openpi's ALOHA
+    # examples send "cam_high" for our "top". A tuple (not a dict) keeps the dataclass hashable.
+    view_aliases: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
         if not 1 <= self.dof <= MAX_ACTION_DIM:
@@ -41,6 +44,24 @@ class Embodiment:
             raise ValidationFailure(f"{self.name}.joint_names", "unique names", list(self.joint_names))
         if not 1 <= len(self.views) <= MAX_VIEWS or len(set(self.views)) != len(self.views):
             raise ValidationFailure(f"{self.name}.views", f"1..{MAX_VIEWS} unique view names", list(self.views))
+        aliases = [a for a, _ in self.view_aliases]
+        if (len(set(aliases)) != len(aliases) or any(v not in self.views for _, v in self.view_aliases)
+                or any(a in self.views and a != v for a, v in self.view_aliases)):
+            raise ValidationFailure(f"{self.name}.view_aliases", f"unique (alias, view) pairs with a view of "
+                                    f"{list(self.views)} and no alias naming another view", list(self.view_aliases))
+
+    @property
+    def alias_to_view(self) -> dict[str, str]:
+        """alias -> view slot name, e.g. {"cam_high": "top", ...} for aloha."""
+        return dict(self.view_aliases)
+
+    @property
+    def view_to_alias(self) -> dict[str, str]:
+        """view slot -> its (first) alias; views without one are left out."""
+        out: dict[str, str] = {}
+        for alias, view in self.view_aliases:
+            out.setdefault(view, alias)
+        return out
 
     @property
     def head_view(self) -> str:
@@ -99,6 +120,7 @@ _ENTRIES: tuple[Embodiment, ...] = (
     Embodiment(
         name="aloha", dof=14, views=("top", "left_wrist", "right_wrist"),
         joint_names=_arm("left", _VIPERX) + _arm("right", _VIPERX),
+        view_aliases=(("cam_high", "top"), ("cam_left_wrist", "left_wrist"), ("cam_right_wrist", "right_wrist")),
         description="Bimanual ALOHA, two ViperX arms (6 joints + gripper each); the MuJoCo sim "
                     "robot (gym-aloha MJCF, DESIGN.md section 3)."),
     Embodiment(

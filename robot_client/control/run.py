@@ -18,6 +18,7 @@ class RunConfig:
     policy: str = "scripted"  # scripted | remote
     server: str = "http://127.0.0.1:8000"
     zenoh: Optional[str] = None  # a Zenoh endpoint (e.g. tcp/127.0.0.1:7447): talk Zenoh, not HTTP
+    openpi: Optional[str] = None  # HOST:PORT of an openpi websocket: talk through openpi-client
     episodes: int = 1
     seed: int = 0
     video: Optional[str] = None
@@ -35,10 +36,22 @@ class RunConfig:
             raise ValueError(f"episodes: expected >= 1, got {self.episodes}")
         if self.policy == "remote" and not self.render:
             raise ValueError("a remote policy needs rendered views (render=True)")
+        if self.openpi is not None:
+            from robot_client.control.openpi_policy import parse_address
+            parse_address(self.openpi)
+            if self.policy != "remote" or self.zenoh:
+                raise ValueError("--openpi drives a remote policy over openpi's websocket: not with --zenoh "
+                                 "or --policy scripted")
+            if self.return_future:
+                raise ValueError("--openpi: the openpi protocol carries no predicted frames (drop --future)")
 
 
-def policy_client(server: str, zenoh: Optional[str], timeout_s: float, token: Optional[str], robot_id: str):
-    """The remote policy's transport: Zenoh when an endpoint is given, else HTTP POST /act."""
+def policy_client(server: str, zenoh: Optional[str], timeout_s: float, token: Optional[str], robot_id: str,
+                  openpi: Optional[str] = None):
+    """The remote policy's transport: openpi-client's websocket or Zenoh when given, else HTTP POST /act."""
+    if openpi:
+        from robot_client.control.openpi_policy import OpenpiPolicyClient
+        return OpenpiPolicyClient(openpi, token=token, robot_id=robot_id)
     if zenoh:
         from geact_proto.client import ZenohPolicyClient
         return ZenohPolicyClient(zenoh, timeout=timeout_s, robot_id=robot_id)
@@ -67,7 +80,7 @@ def run_episode(cfg: RunConfig, seed: int, client=None, video=None) -> EpisodeRe
 def run(cfg: RunConfig) -> dict:
     client = None
     if cfg.policy == "remote":
-        client = policy_client(cfg.server, cfg.zenoh, cfg.timeout_s, cfg.token, cfg.loop.robot_id)
+        client = policy_client(cfg.server, cfg.zenoh, cfg.timeout_s, cfg.token, cfg.loop.robot_id, cfg.openpi)
     video = None
     if cfg.video:
         from robot_client.control.video import VideoWriter

@@ -11,7 +11,7 @@ import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
 import msgpack
 from fastapi import Depends, FastAPI, Request
@@ -31,6 +31,9 @@ from services.gateway.request import ActRequest, parse_body, wants_msgpack
 from services.gateway.settings import GatewaySettings
 from services.zconfig import open_session
 from services.zrpc import HEALTH_SELECTOR
+
+if TYPE_CHECKING:
+    from services.gateway.openpi import OpenpiSettings
 
 log = logging.getLogger("geact.gateway")
 MSGPACK = "application/msgpack"
@@ -108,7 +111,8 @@ class Gateway:
         return chunk, frames
 
 
-def create_app(settings: GatewaySettings) -> FastAPI:
+def create_app(settings: GatewaySettings, openpi: Optional["OpenpiSettings"] = None) -> FastAPI:
+    """`openpi`: also serve the openpi websocket protocol on its own port (services/gateway/openpi.py)."""
     metrics = Metrics()
 
     @asynccontextmanager
@@ -128,9 +132,16 @@ def create_app(settings: GatewaySettings) -> FastAPI:
                 gw.observations = ObservationServer(session, asyncio.get_running_loop(),
                                                     settings.max_observation_bytes, handle, on_error).start()
             app.state.gateway = gw
+            app.state.openpi = None
             try:
+                if openpi is not None:
+                    from services.gateway.openpi import OpenpiServer
+
+                    app.state.openpi = await OpenpiServer(gw, openpi).start()
                 yield
             finally:
+                if app.state.openpi is not None:
+                    await app.state.openpi.stop()
                 gw.close()
 
     app = FastAPI(title="GE-Act 2.0 gateway", version="1", lifespan=lifespan,

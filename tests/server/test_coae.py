@@ -181,18 +181,9 @@ def test_bad_shapes_name_the_argument():
 
 def _tiny_dcae(latent: int, seed: int = 0) -> AutoencoderDC:
     """The `small` layout with `latent` channels and random weights (norm affine/BN stats randomized too)."""
-    cfg = CoAEConfig.from_dict({**COAE_PRESETS.get("small").to_dict(), "latent_channels": latent})
-    torch.manual_seed(seed)
-    ae = AutoencoderDC(**cfg.diffusers_kwargs())
-    with torch.no_grad():
-        for name, p in ae.named_parameters():
-            if "norm" in name:
-                p.add_(0.1 * torch.randn_like(p))
-        for mod in ae.modules():
-            if isinstance(mod, torch.nn.BatchNorm2d):
-                mod.running_mean.normal_(0, 0.1)
-                mod.running_var.uniform_(0.5, 1.5)
-    return ae.eval()
+    from tests.server.test_fidelity import _dcae
+
+    return _dcae(COAE_PRESETS.get("small"), latent, seed)
 
 
 def test_copy_transfer_is_exactly_function_preserving():

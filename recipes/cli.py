@@ -1,0 +1,54 @@
+"""`geact recipe NAME --out DIR [--resume] [--tasks ...] [--device cpu|cuda] [--only STEP ...]`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def recipe(name: str = typer.Argument("sim", help="recipe name: sim (the shipped checkpoint), quick "
+                                                      "(fits a working session), debug (tests)"),
+               out: Path = typer.Option(Path("runs/sim"), help="run folder (data, runs, logs, checkpoint, eval)"),
+               resume: bool = typer.Option(False, help="continue: skip finished steps, resume interrupted ones"),
+               tasks: Optional[list[str]] = typer.Option(None, "--tasks", help="record/train these tasks instead"),
+               device: str = typer.Option("cpu", help="cpu or cuda (training children use CUDA when present)"),
+               only: Optional[list[str]] = typer.Option(None, "--only", help="run only these steps")) -> None:
+        """Record demonstrations, train coae -> svp || idm -> cotrain (KASO), export, evaluate."""
+        import sys
+
+        from geact_server.registry import UnknownNameError
+        from recipes.config import RECIPES
+        from recipes.run import STEPS, RecipeError, RecipeRun, RecipeStopped
+
+        try:
+            cfg = RECIPES.get(name)
+        except UnknownNameError as e:
+            raise typer.BadParameter(str(e), param_hint="NAME") from None
+        if device not in ("cpu", "cuda"):
+            raise typer.BadParameter(f"expected cpu or cuda, got {device!r}", param_hint="--device")
+        bad = [s for s in (only or []) if s not in STEPS]
+        if bad:
+            raise typer.BadParameter(f"expected steps from {list(STEPS)}, got {bad}", param_hint="--only")
+        if tasks:
+            from robot_client.tasks import get_task
+
+            for t in tasks:
+                try:
+                    get_task(t)
+                except KeyError as e:
+                    raise typer.BadParameter(str(e).strip("'\""), param_hint="--tasks") from None
+            cfg = cfg.with_tasks(tuple(tasks))
+        try:
+            state = RecipeRun(cfg, out, resume=resume, device=device).run(only=list(only or []))
+        except RecipeStopped as e:
+            typer.echo(str(e), err=True)
+            raise typer.Exit(128 + e.signum) from None
+        except RecipeError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(1) from None
+        typer.echo(f"recipe {name}: done {sorted(state['done'])} in {out}; checkpoint {out / 'checkpoint'}",
+                   err=sys.stderr.isatty())

@@ -1,0 +1,101 @@
+"""`geact recipe debug`: every step of the real recipe (record -> coae -> cache -> svp || idm ->
+merge -> cotrain -> export -> eval through a served stack) on tiny models and two short episodes,
+killed mid-way with SIGTERM and resumed; plus the checkpoint plumbing and the recipe registry."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from recipes.config import PICK_TASKS, RECIPES, StageRun
+from recipes.run import STEPS
+from robot_client.seeds import RECORD_SEED_BASE
+
+
+def _recipe(out: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "geact_server.cli", "recipe", "debug", "--out", str(out), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")))
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """Run the debug recipe, SIGTERM it once the coae run has started, then --resume it to the end."""
+    out = tmp_path_factory.mktemp("recipe") / "run"
+    first = _recipe(out)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and not (out / "logs" / "coae.log").is_file():
+        time.sleep(0.5)
+    time.sleep(2.0)
+    first.send_signal(signal.SIGTERM)
+    text_first = first.communicate(timeout=900)[0]
+    second = _recipe(out, "--resume")
+    text_second = second.communicate(timeout=1500)[0]
+    return out, first.returncode, text_first, second.returncode, text_second
+
+
+@pytest.mark.timeout(2700)  # the fixture runs the whole recipe twice: ~2 min on 2 idle cores, far more when loaded
+def test_sigterm_stops_cleanly_and_resume_finishes(finished):
+    out, rc1, text1, rc2, text2 = finished
+    assert rc1 == 128 + signal.SIGTERM, text1
+    assert "--resume" in text1
+    assert rc2 == 0, text2
+    state = json.loads((out / "recipe.json").read_text())
+    assert set(state["done"]) == set(STEPS)
+    assert "record" in state["done"]  # the first run finished recording before the kill
+
+
+def test_recording_and_evaluation_seeds_are_disjoint(finished):
+    out = finished[0]
+    state = json.loads((out / "recipe.json").read_text())
+    recorded = {e["seed"] for eps in state["record_summary"].values() for e in eps}
+    assert recorded and min(recorded) >= RECORD_SEED_BASE
+    results = json.loads((out / "eval" / "results.json").read_text())
+    assert results["schema"] == "geact-eval/1"
+    used = {s for row in results["tasks"] for s in row["seeds"]}
+    assert used and max(used) < RECORD_SEED_BASE and not used & recorded
+
+
+def test_exported_checkpoint_is_half_precision_and_serves(finished):
+    out = finished[0]
+    ck = out / "checkpoint"
+    idm = load_file(str(ck / "idm.safetensors"))
+    assert {v.dtype for k, v in idm.items() if v.is_floating_point()} == {torch.float16}
+    coae = load_file(str(ck / "coae.safetensors"))
+    assert coae["latent_mean"].dtype == torch.float32  # statistics keep their precision
+    from geact_server.checkpoint import load_policy
+
+    policy = load_policy(ck, components=("coae", "svp", "idm"))
+    assert all(p.dtype == torch.float32 and not p.is_meta for p in policy.parameters())
+    card = (ck / "MODEL_CARD.md").read_text()
+    assert "geact recipe debug" in card and "success rate" in card and "1000000" in card
+    assert (out / "eval" / "results.png").stat().st_size > 0
+
+
+def test_finished_run_needs_resume_and_then_does_nothing(finished):
+    out = finished[0]
+    again = _recipe(out)
+    text = again.communicate(timeout=120)[0]
+    assert again.returncode == 1 and "--resume" in text
+    t0 = time.monotonic()
+    noop = _recipe(out, "--resume")
+    assert noop.communicate(timeout=120)[0] and noop.returncode == 0
+    assert time.monotonic() - t0 < 60
+
+
+def test_registry_and_configs():
+    assert set(RECIPES.names()) >= {"sim", "quick", "debug"}
+    assert RECIPES.get("sim").tasks == PICK_TASKS and len(PICK_TASKS) == 6
+    with pytest.raises(Exception, match="warmup"):
+        StageRun(steps=10, batch=1, lr=1e-3, warmup=11)
+    with pytest.raises(Exception, match="recipe"):
+        RECIPES.get("simm")
