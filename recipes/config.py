@@ -69,7 +69,7 @@ RECIPES: Registry[RecipeConfig] = Registry("recipe")
 RECIPES.register("sim", RecipeConfig(
     name="sim", preset="sim", tasks=PICK_TASKS, episodes=60,
     coae=StageRun(steps=1500, batch=8, lr=5e-4, warmup=100, extra=_NO_ADV),
-    svp=StageRun(steps=1000, batch=8, lr=3e-4, warmup=100),
+    svp=StageRun(steps=800, batch=8, lr=3e-4, warmup=100),
     idm=StageRun(steps=5000, batch=16, lr=3e-4, warmup=200),
     cotrain=StageRun(steps=150, batch=8, lr=1e-4, warmup=10),
 ))
