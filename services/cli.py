@@ -128,25 +128,28 @@ def gateway(
     openpi_port: Optional[int] = typer.Option(None, min=0, max=65535,
                                               help="also serve openpi clients (websocket, on --http-host) on this "
                                                    "port; off unless given"),
+    console_robots: int = typer.Option(8, min=0, help="GET /console shows the latest request of this many "
+                                                      "robots; 0 turns the console off"),
 ) -> None:
     """Serve the HTTP API and Zenoh-native observations. Reads GEACT_API_TOKEN (bearer token)."""
-    import uvicorn
-
     from services.gateway import GatewaySettings, StageTimeouts, create_app
+    from services.gateway.app import serve_http
     from services.zconfig import ZenohSettings
 
     _logging(log_level)
     settings = GatewaySettings(
         zenoh=ZenohSettings.from_strings(listen=zenoh_listen, connect=connect, mode=mode),
         timeouts=StageTimeouts.uniform(stage_timeout), api_token=GatewaySettings.token_from_env(),
-        max_body_bytes=int(max_body_mb * 1024 * 1024), model_name=model_name)
+        max_body_bytes=int(max_body_mb * 1024 * 1024), model_name=model_name, console_robots=console_robots)
     openpi = None
     if openpi_port is not None:
         from services.gateway.openpi import OpenpiSettings
 
         openpi = OpenpiSettings(port=openpi_port, host=http_host)
-    uvicorn.run(create_app(settings, openpi=openpi), host=http_host, port=http_port, log_level=log_level,
-                access_log=False)
+    # serve_http ends open console streams on SIGTERM; anything else still running after 3 s
+    # (inside the launcher's 5 s grace) is cancelled rather than holding the shutdown.
+    serve_http(create_app(settings, openpi=openpi), host=http_host, port=http_port, log_level=log_level,
+               access_log=False, timeout_graceful_shutdown=3)
 
 
 def register(app: typer.Typer) -> None:

@@ -21,6 +21,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from geact_proto import (ACTION_KEY_TEMPLATE, OBSERVATION_KEY_TEMPLATE, PayloadTooLarge, ProtocolError,
                          StageUnavailable, Unauthenticated, Metadata, WireError, action_key)
 
+from services.gateway.console import ConsoleStore, add_console_routes
 from services.gateway.errors import error_body, status_of
 from services.gateway.images import encode_png, png_base64
 from services.gateway.metrics import Metrics
@@ -78,12 +79,18 @@ class Gateway:
         self.replicas = ReplicaTracker().start(session)
         self.orchestrator = Orchestrator(session, self.replicas, settings.timeouts, metrics, self.executor)
         self.observations: Optional[ObservationServer] = None
+        # The console keeps the latest request per robot (references, no copies) and encodes its
+        # thumbnails in a thread of its own, so a busy browser never competes with stage hops.
+        self.console = (ConsoleStore(settings.console_robots, settings.console_window_s)
+                        if settings.console_robots > 0 else None)
+        self.console_pool = ThreadPoolExecutor(1, thread_name_prefix="console")
 
     def close(self) -> None:
         if self.observations is not None:
             self.observations.stop()
         self.replicas.stop()
         self.executor.shutdown(wait=False, cancel_futures=True)
+        self.console_pool.shutdown(wait=False, cancel_futures=True)
 
     async def model_name(self) -> str:
         """The model the workers run (from a health reply), else the configured name."""
@@ -99,7 +106,8 @@ class Gateway:
             self.orchestrator.model = await asyncio.get_running_loop().run_in_executor(self.executor, ask)
         return self.orchestrator.model or self.settings.model_name or "unknown"
 
-    async def act(self, req: ActRequest, *, publish: bool):
+    async def act(self, req: ActRequest, *, publish: bool, parse_ms: Optional[float] = None):
+        """`parse_ms`: what decoding the body cost the caller (HTTP, openpi), for the console."""
         t0 = time.perf_counter()
         await self.model_name()
         chunk, frames = await self.orchestrator.act(req.observation, req.return_future)
@@ -107,8 +115,32 @@ class Gateway:
             # The topic carries the chunk without predicted frames: robots never need them and
             # they are ~100x the chunk's size.
             self.session.put(action_key(req.observation.robot_id), chunk.packb())
-        self.metrics.request_seconds.labels("act").observe(time.perf_counter() - t0)
+        elapsed = time.perf_counter() - t0
+        self.metrics.request_seconds.labels("act").observe(elapsed)
+        if self.console is not None:
+            timing = dict(chunk.timing_ms, total=elapsed * 1e3 + (parse_ms or 0.0))
+            if parse_ms is not None:
+                timing["parse"] = parse_ms
+            try:
+                self.console.record(req.observation, chunk, frames, timing)  # references only: O(1)
+            except Exception:  # the console must never fail a request
+                log.exception("console: could not record the request")
         return chunk, frames
+
+
+def serve_http(app: FastAPI, **uvicorn_kwargs: Any) -> None:
+    """uvicorn.run, except that SIGTERM/SIGINT also ends the console's event streams at once:
+    uvicorn waits for open responses before shutting down, and an event stream never ends."""
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        def handle_exit(self, sig, frame) -> None:
+            gw = getattr(app.state, "gateway", None)
+            if gw is not None and gw.console is not None:
+                gw.console.close()
+            super().handle_exit(sig, frame)
+
+    Server(uvicorn.Config(app, **uvicorn_kwargs)).run()
 
 
 def create_app(settings: GatewaySettings, openpi: Optional["OpenpiSettings"] = None) -> FastAPI:
@@ -206,7 +238,7 @@ def create_app(settings: GatewaySettings, openpi: Optional["OpenpiSettings"] = N
         req = await loop.run_in_executor(gw.executor, lambda: parse_body(
             body, request.headers.get("content-type"), max_bytes=settings.max_body_bytes))
         parse_ms = (time.perf_counter() - t0) * 1e3
-        chunk, frames = await gw.act(req, publish=True)
+        chunk, frames = await gw.act(req, publish=True, parse_ms=parse_ms)
         timing = dict(chunk.timing_ms, parse=parse_ms, total=(time.perf_counter() - t0) * 1e3)
         msgpack_out = wants_msgpack(request.headers.get("accept"))
         if frames is not None:
@@ -250,5 +282,6 @@ def create_app(settings: GatewaySettings, openpi: Optional["OpenpiSettings"] = N
             metrics.live_workers.labels(stage).set(len(ids))
         return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
+    add_console_routes(app, token=settings.api_token, gateway=gateway)
     return app
 

@@ -63,6 +63,14 @@ class ReplicaTracker:
         with self._lock:
             return {s.value: sorted(ids) for s, ids in self._live.items()}
 
+    def status(self) -> dict[str, list[dict]]:
+        """Per stage, each live replica with its requests in flight and whether it just failed."""
+        now = time.monotonic()
+        with self._lock:
+            return {s.value: [{"id": w, "inflight": self._inflight.get((s, w), 0),
+                               "suspect": self._suspect.get((s, w), 0) > now} for w in sorted(ids)]
+                    for s, ids in self._live.items()}
+
     def missing(self, stages: Iterable[Stage] = tuple(Stage)) -> list[str]:
         with self._lock:
             return [s.value for s in stages if not self._live[s]]
