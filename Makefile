@@ -17,11 +17,17 @@ test: setup
 
 setup: sysdeps $(STAMP)
 
-# MuJoCo's EGL renderer needs the Mesa GL/EGL libraries (software llvmpipe on CPU-only machines).
+# MuJoCo's EGL renderer needs the Mesa GL/EGL libraries (software llvmpipe on CPU-only machines);
+# the console's browser test (tests/services/test_console_browser.py) needs a headless Chromium and
+# its driver. Each is installed with apt only when missing.
 sysdeps:
 	@if ! ldconfig -p | grep -q 'libEGL.so.1' || ! ldconfig -p | grep -q 'libGL.so.1'; then \
 	  echo "installing Mesa EGL/GL libraries (apt)"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri; \
+	fi
+	@if ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; then \
+	  echo "installing headless Chromium and chromedriver (apt)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver; \
 	fi
 
 # torch is pinned and installed first: a looser requirement would pull a multi-GB CUDA build.

@@ -123,12 +123,14 @@ AUTH = {"authorization": f"Bearer {TOKEN}"}
 
 def test_console_needs_the_token(app_client):
     c = app_client
-    for path in ("/console", "/console/state", "/console/events?once=1", "/console/static/console.js",
-                 "/console/frames/r1/1/view/top/0.jpg"):
+    for path in ("/console", "/console/state", "/console/events?once=1", "/console/frames/r1/1/view/top/0.jpg"):
         r = c.get(path)
         assert r.status_code == 401 and r.json()["error"]["code"] == "unauthenticated", (path, r.text)
     assert c.get("/console", headers={"authorization": "Bearer nope"}).status_code == 401
     assert c.get("/console?token=nope", follow_redirects=False).status_code == 401
+    r = c.get("/console", headers={"accept": "text/html,application/xhtml+xml"})  # a browser: a page that says how
+    assert r.status_code == 401 and "/console?token=" in r.text and r.headers["content-type"].startswith("text/html")
+    assert c.get("/console/static/console.js").status_code == 200  # code and style hold no data: open
     r = c.get("/console", headers=AUTH)
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
     assert "script-src 'self'" in r.headers["content-security-policy"]

@@ -32,6 +32,16 @@ PAGE_HEADERS = {"Content-Security-Policy": CSP, "X-Content-Type-Options": "nosni
                 "Referrer-Policy": "no-referrer", "Cache-Control": "no-cache"}
 
 
+DENIED = b"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
+<title>GE-Act console: not authorized</title><link rel="icon" href="/console/static/favicon.svg" type="image/svg+xml">
+<link rel="stylesheet" href="/console/static/console.css"></head>
+<body><main><h1>Not authorized</h1>
+<p>This gateway requires its API token. Open <code>/console?token=&lt;GEACT_API_TOKEN&gt;</code> once;
+the browser then keeps a cookie for the console.</p></main></body></html>
+"""
+
+
 def cookie_value(token: str) -> str:
     return hmac.new(token.encode(), b"geact-console-v1", hashlib.sha256).hexdigest()
 
@@ -73,13 +83,20 @@ def add_console_routes(app: FastAPI, *, token: Optional[str], gateway: Callable[
             resp = RedirectResponse("/console", status_code=303, headers={"Cache-Control": "no-store"})
             resp.set_cookie(COOKIE, cookie_value(token), httponly=True, samesite="strict", path="/console")
             return resp
-        check(request)
+        try:
+            check(request)
+        except Unauthenticated:
+            if "text/html" not in request.headers.get("accept", ""):
+                raise  # an API client: the JSON envelope, as everywhere else
+            return Response(DENIED, status_code=401, media_type="text/html; charset=utf-8",
+                            headers={**PAGE_HEADERS, "WWW-Authenticate": "Bearer"})
         store(request)
         return Response(files["index.html"], media_type="text/html; charset=utf-8", headers=PAGE_HEADERS)
 
     @app.get("/console/static/{name}", include_in_schema=False)
     async def console_static(request: Request, name: str) -> Response:
-        check(request)
+        # Open on purpose: the page's code and style hold nothing secret, and the "not
+        # authorized" page needs its stylesheet. Every route with data checks the token.
         if name not in STATIC:
             return JSONResponse({"error": {"code": "not_found", "message": f"no console file {name!r}"}}, 404)
         return Response(files[name], media_type=STATIC[name], headers=PAGE_HEADERS)
