@@ -63,7 +63,12 @@ def simulate(task: str = typer.Option(..., "--task", help="a name from `robot_cl
              token: Optional[str] = typer.Option(None, envvar="GEACT_API_TOKEN"),
              ood: Optional[str] = typer.Option(None, help="lighting,texture,distractors=N,positions=S"),
              future: bool = typer.Option(False, help="ask the server for predicted frames (shown in --video)"),
-             headless: bool = typer.Option(False, help="scripted only: skip rendering (black views)")) -> None:
+             headless: bool = typer.Option(False, help="scripted only: skip rendering (black views)"),
+             rerun: Optional[str] = typer.Option(None, help="write a Rerun recording here (.rrd): views, imagined "
+                                                 "frames, executed and planned actions, state, stage timings, "
+                                                 "outcome; one timeline per episode (needs the `rerun` extra)"),
+             rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="stream the same recording to a Rerun "
+                                              "viewer started for this run (needs a display)")) -> None:
     """Run episodes of a task under the scripted expert or a remote GE-Act server."""
     from robot_client.control.loop import LoopConfig
     from robot_client.control.run import RunConfig, run
@@ -76,9 +81,16 @@ def simulate(task: str = typer.Option(..., "--task", help="a name from `robot_cl
         cfg = RunConfig(task=task, policy=policy, server=server, zenoh=zenoh, openpi=openpi, episodes=episodes,
                         seed=seed, video=video,
                         loop=LoopConfig(async_mode=async_mode, execute_n=execute_n), ood=_ood(ood),
-                        timeout_s=timeout, token=token, render=not headless, return_future=future)
+                        timeout_s=timeout, token=token, render=not headless, return_future=future,
+                        rerun=rerun, rerun_spawn=rerun_spawn)
     except (KeyError, ValueError) as e:
         raise typer.BadParameter(str(e).strip("'\"")) from None
+    if rerun or rerun_spawn:
+        from robot_client.control.rerun_log import RerunMissing, import_rerun
+        try:
+            import_rerun()
+        except RerunMissing as e:
+            raise typer.BadParameter(str(e), param_hint="--rerun") from None
     summary = run(cfg)
     _emit(summary, as_json)
     if any(e.get("error") for e in summary["per_episode"]):

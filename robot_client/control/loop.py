@@ -88,9 +88,10 @@ def check_chunk(chunk: ActionChunk) -> ActionChunk:
 
 class SimLoop:
     def __init__(self, env: SimEnv, policy: Policy, resolve: Callable[[str], Goal], config: LoopConfig = LoopConfig(),
-                 *, video=None, hook: StepHook | None = None):
+                 *, video=None, hook: StepHook | None = None, recorder=None):
+        """`recorder`: a RerunRecorder (or anything with its hooks), called from this thread only."""
         self.env, self.policy, self.resolve, self.cfg = env, policy, resolve, config
-        self.video, self.hook = video, hook
+        self.video, self.hook, self.recorder = video, hook, recorder
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="policy") if policy.remote else None
         self._tick: float | None = None
 
@@ -134,9 +135,17 @@ class SimLoop:
             time.sleep(max(0.0, self._tick - now))
             self._tick += CONTROL_DT
         self.env.step(action)
-        if self.video is not None:
-            self.video.write(self.env.render(), chunk.future_frames if chunk is not None else None, offset)
+        if self.video is not None or self.recorder is not None:
+            images = self.env.render() if self.env.can_render else None  # once, for both
+            if self.video is not None:
+                self.video.write(images, chunk.future_frames if chunk is not None else None, offset)
+            if self.recorder is not None:
+                self.recorder.on_step(self.env.steps, images, self.env.state(), action)
         return self.hook(self.env, instruction) if self.hook else None
+
+    def _adopted(self, chunk: ActionChunk, step0: int, res: EpisodeResult) -> None:
+        if self.recorder is not None:
+            self.recorder.on_chunk(step0, chunk, res.latencies_ms[-1] if res.latencies_ms else None)
 
     def _done(self, instruction: str) -> bool:
         return checks.success(self.resolve(instruction), self.env)
@@ -151,6 +160,8 @@ class SimLoop:
         step0 = 0  # env step at which chunk row 0 is due
         pending: tuple[Future | ActionChunk | None, int] | None = None
         blend: tuple[ActionChunk, int, int] | None = None  # (old chunk, its step0, blend start step)
+        if self.recorder is not None:
+            self.recorder.begin_episode(episode.task, episode.seed, instruction)
 
         def request(step: int) -> tuple:
             obs = observe(env, instruction, cfg.robot_id)
@@ -182,6 +193,7 @@ class SimLoop:
                         instruction = switched
                     continue
                 failures, chunk, step0, pending, blend = 0, got, s, None, None
+                self._adopted(chunk, step0, res)
             n = cfg.execute_n or chunk.execute_n
             offset = env.steps - step0
             if cfg.async_mode:
@@ -196,6 +208,7 @@ class SimLoop:
                         if got is not None and env.steps - s < DENSE_ACTIONS:
                             blend = (chunk, step0, env.steps)
                             chunk, step0 = got, s
+                            self._adopted(chunk, step0, res)
                             offset = env.steps - step0
                     elif offset >= DENSE_ACTIONS:
                         fut.result()  # everything predicted has been executed: wait for the reply
@@ -219,12 +232,16 @@ class SimLoop:
                 action = chunk.actions[offset]
             switched = self._step(action, instruction, chunk, offset)
             if switched and switched != instruction:
+                if self.recorder is not None:
+                    self.recorder.note(env.steps, f"instruction switched to {switched!r}", "INFO")
                 instruction, chunk, pending, blend = switched, None, None, None
         res.instruction = instruction
         goal = self.resolve(instruction)
         res.success, res.follow, res.steps = bool(checks.success(goal, env)), bool(checks.follow(goal, env)), env.steps
         if res.error is None and not res.success and env.steps >= max_steps:
             res.extra["timeout"] = True
+        if self.recorder is not None:
+            self.recorder.end_episode(res)
         return res
 
     def close(self) -> None:

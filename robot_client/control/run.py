@@ -28,6 +28,8 @@ class RunConfig:
     token: Optional[str] = None
     render: bool = True  # False: headless scripted runs (black frames in the observation)
     return_future: bool = False
+    rerun: Optional[str] = None  # write a Rerun recording (.rrd) here
+    rerun_spawn: bool = False  # and/or stream it to a Rerun viewer started for this run
 
     def __post_init__(self) -> None:
         if self.policy not in ("scripted", "remote"):
@@ -63,13 +65,13 @@ def _resolver(episode):
     return lambda instruction: episode.goal
 
 
-def run_episode(cfg: RunConfig, seed: int, client=None, video=None) -> EpisodeResult:
+def run_episode(cfg: RunConfig, seed: int, client=None, video=None, recorder=None) -> EpisodeResult:
     episode = get_task(cfg.task).episode(seed, cfg.ood)
-    env = SimEnv(episode.scene, render=cfg.render or video is not None)
+    env = SimEnv(episode.scene, render=cfg.render or video is not None or recorder is not None)
     resolve = _resolver(episode)
     policy = (ScriptedPolicy(env, resolve, seed=seed) if cfg.policy == "scripted"
               else RemotePolicy(client, return_future=cfg.return_future))
-    loop = SimLoop(env, policy, resolve, cfg.loop, video=video)
+    loop = SimLoop(env, policy, resolve, cfg.loop, video=video, recorder=recorder)
     try:
         return loop.run(episode)
     finally:
@@ -78,6 +80,11 @@ def run_episode(cfg: RunConfig, seed: int, client=None, video=None) -> EpisodeRe
 
 
 def run(cfg: RunConfig) -> dict:
+    recorder = None
+    if cfg.rerun or cfg.rerun_spawn:  # first: a missing SDK fails before anything starts
+        from robot_client.control.rerun_log import RerunRecorder
+        recorder = RerunRecorder(cfg.rerun, spawn=cfg.rerun_spawn,
+                                 recording_name=f"{cfg.task} seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1}")
     client = None
     if cfg.policy == "remote":
         client = policy_client(cfg.server, cfg.zenoh, cfg.timeout_s, cfg.token, cfg.loop.robot_id, cfg.openpi)
@@ -86,8 +93,10 @@ def run(cfg: RunConfig) -> dict:
         from robot_client.control.video import VideoWriter
         video = VideoWriter(cfg.video, VIEWS, prediction_row=cfg.return_future)
     try:
-        results = [run_episode(cfg, cfg.seed + k, client, video) for k in range(cfg.episodes)]
+        results = [run_episode(cfg, cfg.seed + k, client, video, recorder) for k in range(cfg.episodes)]
     finally:
+        if recorder is not None:
+            recorder.close()
         if video is not None:
             video.close()
         if client is not None:
