@@ -36,7 +36,7 @@ except ImportError:
     SELENIUM = False
 
 pytestmark = [
-    pytest.mark.timeout(900),
+    pytest.mark.timeout(1800),
     pytest.mark.skipif(CHROMIUM is None or CHROMEDRIVER is None,
                        reason="no headless Chromium/chromedriver: apt-get install chromium chromium-driver "
                               "(`make sysdeps` does)"),
@@ -67,11 +67,11 @@ def stack(tmp_path_factory):
     with open(log, "w") as out:
         launcher = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "serve", "--preset", "debug", "--http-port", str(http_port),
-             "--zenoh-listen", ep, "--stage-timeout", "60", "--ready-timeout", "600"],
+             "--zenoh-listen", ep, "--stage-timeout", "60", "--ready-timeout", "1200"],
             cwd=ROOT, env=env, start_new_session=True, stdout=out, stderr=subprocess.STDOUT)
     try:
         # ~30 s on 2 idle cores; far longer when a training job holds them (four processes import torch)
-        wait_for(lambda: httpx.get(f"{url}/readyz", timeout=1).status_code == 200, 600, "the stack to be ready", 0.5)
+        wait_for(lambda: httpx.get(f"{url}/readyz", timeout=1).status_code == 200, 1200, "the stack to be ready", 0.5)
         yield {"url": url, "launcher": launcher, "log": log, "env": env}
     finally:
         _kill_group(launcher)

@@ -220,3 +220,24 @@ def test_robot_client_simulate_over_zenoh(stack):
                             timeout_s=20.0))
     (ep,) = summary["per_episode"]
     assert ep["calls"] >= 2 and not ep.get("error") and ep["rejected_chunks"] == 0, ep
+
+
+def test_console_sees_each_transport(stack):
+    """Gateway.act records every path (HTTP JSON with futures, Zenoh-native) into the console,
+    with the HTTP parse time, and the frame URLs serve the request's own views."""
+    c = stack.client
+    r = c.post("/act", json=json_body(robot_id="con-http", return_future=True))
+    assert r.status_code == 200
+    with open_session(ZenohSettings(connect=(stack.ep,))) as robot:
+        sub = robot.declare_subscriber(action_key("con-zenoh"), zenoh.handlers.FifoChannel(4))
+        time.sleep(0.3)
+        robot.put(observation_key("con-zenoh"), packb(msgpack_doc(robot_id="con-zenoh")))
+        sub.handler.recv()
+        sub.undeclare()
+    robots = {x["robot_id"]: x for x in c.get("/console/state").json()["robots"]}
+    http, zen = robots["con-http"], robots["con-zenoh"]
+    assert http["future"] == {"top": 6, "left_wrist": 6, "right_wrist": 6} and zen["future"] is None
+    assert "parse" in http["timing"]["rows"] and "parse" not in zen["timing"]["rows"]
+    assert http["timing"]["total"] > 0 and http["stats"]["n"] == 1
+    img = c.get(f"/console/frames/con-http/{http['seq']}/future/top/0.jpg")
+    assert img.status_code == 200 and img.content[:3] == b"\xff\xd8\xff"
