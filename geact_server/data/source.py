@@ -8,13 +8,13 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from geact_proto import EMBODIMENTS, get_embodiment
-from geact_proto.dataset import DatasetError, LeRobotDataset
+from geact_proto.dataset import DatasetError, LeRobotReader
 from geact_proto.dataset.episode import ACTION_KEY, IMAGE_PREFIX, STATE_KEY
 
 
 @dataclass
 class Source:
-    ds: LeRobotDataset
+    ds: LeRobotReader
     embodiment: str
 
     @property
@@ -27,7 +27,7 @@ class Source:
         return get_embodiment(self.embodiment).views
 
 
-def _check(ds: LeRobotDataset, embodiment: str) -> None:
+def _check(ds: LeRobotReader, embodiment: str) -> None:
     spec = get_embodiment(embodiment)
     info = str(ds.root / "meta" / "info.json")
     missing = [v for v in spec.views if v not in ds.views]
@@ -43,7 +43,7 @@ def _check(ds: LeRobotDataset, embodiment: str) -> None:
 
 def open_source(root: str | Path, embodiment: Optional[str] = None) -> Source:
     """Open and validate a dataset. The embodiment is `embodiment` or else info.json's robot_type."""
-    ds = LeRobotDataset(root)  # raises DatasetError naming the file and field
+    ds = LeRobotReader(root)  # raises DatasetError naming the file and field
     emb = embodiment or ds.info.get("robot_type")
     if emb not in EMBODIMENTS:
         raise DatasetError(str(ds.root / "meta" / "info.json"), "robot_type",

@@ -5,7 +5,7 @@ import json
 import numpy as np
 from typer.testing import CliRunner
 
-from geact_proto.dataset import LeRobotDataset
+from geact_proto.dataset import LeRobotReader
 from robot_client.cli import app
 
 
@@ -16,7 +16,7 @@ def test_record_writes_a_readable_dataset(tmp_path):
     assert r.exit_code == 0, r.output
     summary = json.loads(r.output.strip().splitlines()[-1])
     (ep,) = summary["episodes"]
-    ds = LeRobotDataset(out)
+    ds = LeRobotReader(out)
     assert len(ds) == 1 and ds.fps == 30 and ds.views == ("top", "left_wrist", "right_wrist")
     n = ds.length(0)
     assert n == ep["steps"] > 30

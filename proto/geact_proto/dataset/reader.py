@@ -1,9 +1,16 @@
-"""Read a LeRobot v3 dataset from a local folder, validating everything before training starts."""
+"""Read a LeRobot v3 dataset from a local folder, validating everything before training starts.
+
+Reads what lerobot's own writer produces as well as ours: data and video files rolled by size
+(each episode names its `data/...` and `videos/<key>/...` chunk and file index, and the reader
+follows them), `meta/tasks.parquet` with the task string as the table's (pandas) index or, as
+geact wrote it before, as a plain column, and instructions either from geact's `segments` column
+of the episodes table or, when that column is absent, from runs of the standard per-frame
+`task_index`. Columns are read as Arrow and kept as NumPy arrays.
+"""
 
 from __future__ import annotations
 
 import json
-from functools import cached_property
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -13,14 +20,85 @@ from geact_proto.dataset.episode import (ACTION_KEY, CODEBASE_VERSION, IMAGE_PRE
                                          Episode, Segment)
 
 REQUIRED_COLUMNS = ("timestamp", "frame_index", "episode_index", "index")
+EPISODE_COLUMNS = ("episode_index", "length", "dataset_from_index", "dataset_to_index")
 
 
-class LeRobotDataset:
-    """Random access to episodes: metadata, state/action arrays and decoded frames."""
+def column_numpy(table, name: str, where: str) -> np.ndarray:
+    """One column as NumPy: scalars -> [N], fixed-size or equal-length lists -> [N, D]."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    col = table.column(name)
+    col = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    if col.null_count:
+        row = int(np.argmax(~np.asarray(col.is_valid())))
+        raise DatasetError(where, f"{name}[row {row}]", "null value")
+    t = col.type
+    if pa.types.is_fixed_size_list(t) or pa.types.is_list(t) or pa.types.is_large_list(t):
+        n = len(col)
+        if not pa.types.is_fixed_size_list(t):
+            lens = pc.list_value_length(col).to_numpy(zero_copy_only=False)
+            if n and (lens != lens[0]).any():
+                row = int(np.argmax(lens != lens[0]))
+                raise DatasetError(where, f"{name}[row {row}]", f"has {lens[row]} values, row 0 has {lens[0]}")
+        flat = col.flatten().to_numpy(zero_copy_only=False)  # flatten() honours slice offsets
+        return flat.reshape(n, -1) if n else flat.reshape(0, t.list_size if pa.types.is_fixed_size_list(t) else 0)
+    return col.to_numpy(zero_copy_only=False)
+
+
+def read_tasks(path: Path) -> dict[int, str]:
+    """task_index -> task from meta/tasks.parquet, in either layout:
+
+    lerobot (pandas `DataFrame.to_parquet` with the task string as the index): a column `task`
+    (or the pandas index column, e.g. `__index_level_0__`) beside `task_index`, and pandas
+    metadata naming it as the index; geact before the fix: plain columns `task_index`, `task`.
+    """
+    import pyarrow.parquet as pq
+
+    if not path.is_file():
+        raise DatasetError(str(path), "file", "missing")
+    try:
+        table = pq.read_table(path)
+    except Exception as e:  # pyarrow raises several types for truncated/corrupt files
+        raise DatasetError(str(path), "parquet", f"unreadable ({type(e).__name__}: {e})") from None
+    names = table.column_names
+    if "task_index" not in names:
+        raise DatasetError(str(path), "task_index", f"column missing (has {names})")
+    task_col = "task" if "task" in names else None
+    if task_col is None:
+        meta = (table.schema.metadata or {}).get(b"pandas")
+        index_cols = json.loads(meta).get("index_columns", []) if meta else []
+        task_col = next((c for c in index_cols if isinstance(c, str) and c in names), None)
+    if task_col is None:
+        raise DatasetError(str(path), "task", f"no task column or pandas index column (has {names})")
+    idx = column_numpy(table, "task_index", str(path))
+    texts = table.column(task_col).to_pylist()
+    if len(set(idx.tolist())) != len(idx):
+        raise DatasetError(str(path), "task_index", "duplicate values")
+    return {int(i): str(s) for i, s in zip(idx, texts)}
+
+
+def segments_from_task_index(task_index: np.ndarray, tasks: dict[int, str]) -> list[Segment]:
+    """Instruction segments = maximal runs of one task_index (negative = no instruction)."""
+    if len(task_index) == 0:
+        return []
+    cut = np.flatnonzero(np.diff(task_index)) + 1
+    starts, ends = np.r_[0, cut], np.r_[cut, len(task_index)]
+    out = []
+    for a, b in zip(starts, ends):
+        k = int(task_index[a])
+        text = tasks.get(k, "") if k >= 0 else ""
+        if text.strip():
+            out.append(Segment(int(a), int(b), text))
+    return out
+
+
+class LeRobotReader:
+    """Random access to episodes of a local LeRobot v3 folder: metadata, state/action arrays,
+    timestamps, instruction segments and decoded frames. (Not lerobot's `LeRobotDataset`: this is
+    geact's own reader, with an episode-level API.)"""
 
     def __init__(self, root: str | Path):
-        import pyarrow.parquet as pq
-
         self.root = Path(root)
         info_path = self.root / "meta" / "info.json"
         if not info_path.is_file():
@@ -40,83 +118,168 @@ class LeRobotDataset:
         self.views = tuple(k[len(IMAGE_PREFIX):] for k, v in feats.items()
                            if k.startswith(IMAGE_PREFIX) and v.get("dtype") == "video")
         self.has_state, self.has_action = STATE_KEY in feats, ACTION_KEY in feats
-        self._episodes = self._read_table(self.root / "meta" / "episodes", ("episode_index", "length",
-                                                                          "dataset_from_index", "dataset_to_index"))
-        tasks_path = self.root / "meta" / "tasks.parquet"
-        if not tasks_path.is_file():
-            raise DatasetError(str(tasks_path), "file", "missing")
-        t = pq.read_table(tasks_path).to_pydict()
-        self.tasks = dict(zip(t["task_index"], t["task"]))
-        need = REQUIRED_COLUMNS + ((STATE_KEY,) if self.has_state else ()) + ((ACTION_KEY,) if self.has_action else ())
-        self._data = self._read_table(self.root / "data", need)
+        self._read_episodes()
+        self.tasks = read_tasks(self.root / "meta" / "tasks.parquet")
+        self._read_data()
         self._validate()
 
-    def _read_table(self, folder: Path, required: Sequence[str]) -> dict:
-        import pyarrow as pa
+    # -- loading ------------------------------------------------------------------------------
+
+    @staticmethod
+    def _read_parquet(path: Path, required: Sequence[str], skip_prefix: str = ""):
         import pyarrow.parquet as pq
 
+        if not path.is_file():
+            raise DatasetError(str(path), "file", "missing")
+        try:
+            cols = pq.read_schema(path).names
+            table = pq.read_table(path, columns=[c for c in cols if not (skip_prefix and c.startswith(skip_prefix))])
+        except Exception as e:  # pyarrow raises several types for truncated/corrupt files
+            raise DatasetError(str(path), "parquet", f"unreadable ({type(e).__name__}: {e})") from None
+        missing = [c for c in required if c not in table.column_names]
+        if missing:
+            raise DatasetError(str(path), missing[0], f"column missing (has {table.column_names})")
+        return table
+
+    def _read_episodes(self) -> None:
+        import pyarrow as pa
+
+        folder = self.root / "meta" / "episodes"
         files = sorted(folder.glob("chunk-*/file-*.parquet"))
         if not files:
             raise DatasetError(str(folder), "files", "no chunk-*/file-*.parquet found")
-        tables = []
-        for f in files:
-            try:
-                tables.append(pq.read_table(f))
-            except Exception as e:  # pyarrow raises several types for truncated/corrupt files
-                raise DatasetError(str(f), "parquet", f"unreadable ({type(e).__name__}: {e})") from None
-            missing = [c for c in required if c not in tables[-1].column_names]
-            if missing:
-                raise DatasetError(str(f), missing[0], f"column missing (has {tables[-1].column_names})")
-        return pa.concat_tables(tables, promote_options="default").to_pydict()
+        # lerobot stores per-episode stats as hundreds of `stats/...` columns: not needed here
+        table = pa.concat_tables([self._read_parquet(f, EPISODE_COLUMNS, skip_prefix="stats/") for f in files],
+                                 promote_options="default")
+        order = np.argsort(column_numpy(table, "episode_index", str(folder)), kind="stable")
+        table = table.take(pa.array(order))
+        self._ep_file = str(folder)
+        self._ep = {c: column_numpy(table, c, str(folder)) for c in table.column_names
+                    if c not in ("segments", "tasks")}
+        self._segments_col = table.column("segments").to_pylist() if "segments" in table.column_names else None
+        self._ep_tasks = table.column("tasks").to_pylist() if "tasks" in table.column_names else None
+        if len(np.unique(self._ep["episode_index"])) != len(order):
+            raise DatasetError(str(folder), "episode_index", "duplicate episode indices")
+
+    def _ep_int(self, col: str, i: int, default: int = 0) -> int:
+        return int(self._ep[col][i]) if col in self._ep else default
+
+    def _read_data(self) -> None:
+        """Load each data file an episode names (data/chunk_index, data/file_index) and locate every
+        episode's rows in it by its global frame `index` (dataset_from_index .. dataset_to_index)."""
+        need = REQUIRED_COLUMNS + ((STATE_KEY,) if self.has_state else ()) + ((ACTION_KEY,) if self.has_action else ())
+        n = len(self)
+        if "data/chunk_index" in self._ep and "data/file_index" in self._ep:
+            keys = [(self._ep_int("data/chunk_index", i), self._ep_int("data/file_index", i)) for i in range(n)]
+        else:  # no file index recorded: every data file, in name order, is one table
+            keys = [None] * n
+        spans: dict = {}  # file key -> (first row, end row) in the concatenated columns
+        parts: list[dict] = []
+        self._data_files: list[tuple[Path, int, int]] = []  # (path, first row, end row)
+        start = 0
+        for k in sorted(set(keys), key=lambda k: (-1, -1) if k is None else k):
+            if k is None:
+                paths = sorted((self.root / "data").glob("chunk-*/file-*.parquet"))
+                if not paths:
+                    raise DatasetError(str(self.root / "data"), "files", "no chunk-*/file-*.parquet found")
+            else:
+                paths = [self.root / self.info["data_path"].format(chunk_index=k[0], file_index=k[1])]
+            first = start
+            for p in paths:
+                t = self._read_parquet(p, need)
+                parts.append({c: column_numpy(t, c, str(p)) for c in need + ("task_index",) if c in t.column_names})
+                self._data_files.append((p, start, start + t.num_rows))
+                start += t.num_rows
+            spans[k] = (first, start, str(paths[0]) if k is not None else str(self.root / "data"))
+        self._n_rows = start
+
+        def cat(c, dtype):
+            return np.concatenate([q[c] for q in parts]).astype(dtype) if parts else np.zeros(0, dtype)
+
+        self._index = cat("index", np.int64)
+        self._timestamp = cat("timestamp", np.float32)
+        self._task_index = cat("task_index", np.int64) if all("task_index" in q for q in parts) else None
+        self._state = cat(STATE_KEY, np.float32) if self.has_state else None
+        self._action = cat(ACTION_KEY, np.float32) if self.has_action else None
+        self._row_start = np.zeros(n, dtype=np.int64)
+        for i, k in enumerate(keys):
+            a, length = int(self._ep["dataset_from_index"][i]), self.length(i)
+            f0, f1, where = spans[k]
+            idx = self._index[f0:f1]
+            pos = a - int(idx[0]) if len(idx) else -1  # lerobot and geact: rows in `index` order
+            if not (0 <= pos < len(idx)) or idx[pos] != a:
+                hit = np.flatnonzero(idx == a)
+                pos = int(hit[0]) if len(hit) else -1
+            if pos < 0 or pos + length > len(idx) or (length and idx[pos + length - 1] != a + length - 1):
+                raise DatasetError(where, f"episode {i}.dataset_from_index",
+                                   f"rows with index [{a}, {a + length}) not found in this data file")
+            self._row_start[i] = f0 + pos
 
     def _validate(self) -> None:
         info_path = str(self.root / "meta" / "info.json")
-        n_rows = len(self._data["index"])
-        if n_rows != self.info["total_frames"]:
-            raise DatasetError(info_path, "total_frames", f"says {self.info['total_frames']}, data has {n_rows} rows")
-        if len(self._episodes["episode_index"]) != self.info["total_episodes"]:
+        if self._n_rows != self.info["total_frames"]:
+            raise DatasetError(info_path, "total_frames",
+                               f"says {self.info['total_frames']}, data has {self._n_rows} rows")
+        if len(self) != self.info["total_episodes"]:
             raise DatasetError(info_path, "total_episodes",
-                               f"says {self.info['total_episodes']}, episodes table has "
-                               f"{len(self._episodes['episode_index'])}")
-        ep_file = str(self.root / "meta" / "episodes")
-        for i, (a, b, n) in enumerate(zip(self._episodes["dataset_from_index"], self._episodes["dataset_to_index"],
-                                          self._episodes["length"])):
-            if b - a != n or b > n_rows:
-                raise DatasetError(ep_file, f"episode {i}.dataset_to_index",
-                                   f"row range [{a}, {b}) does not match length {n} / {n_rows} rows")
-        for key, present in ((STATE_KEY, self.has_state), (ACTION_KEY, self.has_action)):
-            if present:
-                arr = np.asarray(self._data[key], dtype=np.float32)
-                if not np.isfinite(arr).all():
-                    row = int(np.argwhere(~np.isfinite(arr))[0, 0])
-                    raise DatasetError(str(self.root / "data"), f"{key}[row {row}]", "NaN or inf")
+                               f"says {self.info['total_episodes']}, episodes table has {len(self)}")
+        for i in range(len(self)):
+            a, b, n = (int(self._ep[c][i]) for c in ("dataset_from_index", "dataset_to_index", "length"))
+            if b - a != n or n < 1:
+                raise DatasetError(self._ep_file, f"episode {i}.dataset_to_index",
+                                   f"row range [{a}, {b}) does not match length {n}")
+        for key, arr in ((STATE_KEY, self._state), (ACTION_KEY, self._action)):
+            if arr is not None and not np.isfinite(arr).all():
+                row = int(np.argwhere(~np.isfinite(arr))[0, 0])
+                path = next(p for p, s, e in self._data_files if s <= row < e)
+                raise DatasetError(str(path), f"{key}[row {row}]", "NaN or inf")
+        if self._task_index is not None and self._segments_col is None:
+            bad = np.flatnonzero((self._task_index >= 0) & ~np.isin(self._task_index, list(self.tasks)))
+            if len(bad):
+                raise DatasetError(str(self.root / "meta" / "tasks.parquet"), "task_index",
+                                   f"data row {int(bad[0])} has task_index {int(self._task_index[bad[0]])}, "
+                                   f"not in the tasks table")
         for view in self.views:
-            p = self._video_path(view)
-            if not p.is_file():
-                raise DatasetError(str(p), f"{IMAGE_PREFIX}{view}", "video file missing")
+            col = f"videos/{IMAGE_PREFIX}{view}/from_timestamp"
+            if col not in self._ep:
+                raise DatasetError(self._ep_file, col, "column missing")
+            for p in sorted({self._video_path(view, i) for i in range(len(self))}):
+                if not p.is_file():
+                    raise DatasetError(str(p), f"{IMAGE_PREFIX}{view}", "video file missing")
 
     # -- metadata -------------------------------------------------------------------------------
 
     def __len__(self) -> int:
-        return len(self._episodes["episode_index"])
-
-    @cached_property
-    def _state(self) -> Optional[np.ndarray]:
-        return np.asarray(self._data[STATE_KEY], dtype=np.float32) if self.has_state else None
-
-    @cached_property
-    def _action(self) -> Optional[np.ndarray]:
-        return np.asarray(self._data[ACTION_KEY], dtype=np.float32) if self.has_action else None
+        return len(self._ep["episode_index"])
 
     def length(self, i: int) -> int:
-        return int(self._episodes["length"][i])
-
-    def segments(self, i: int) -> list[Segment]:
-        segs = self._episodes.get("segments", [None] * len(self))[i] or []
-        return [Segment(int(s["start"]), int(s["end"]), s["instruction"]) for s in segs]
+        return int(self._ep["length"][i])
 
     def _rows(self, i: int) -> slice:
-        return slice(int(self._episodes["dataset_from_index"][i]), int(self._episodes["dataset_to_index"][i]))
+        a = int(self._row_start[i])
+        return slice(a, a + self.length(i))
+
+    def segments(self, i: int) -> list[Segment]:
+        """Instruction segments of episode i: geact's `segments` column when the dataset has one,
+        else the runs of its per-frame task_index (how lerobot records the task of each frame)."""
+        if self._segments_col is not None:
+            return [Segment(int(s["start"]), int(s["end"]), s["instruction"]) for s in self._segments_col[i] or []]
+        if self._task_index is None:
+            return []
+        return segments_from_task_index(self._task_index[self._rows(i)], self.tasks)
+
+    def task_index(self, i: int) -> Optional[np.ndarray]:
+        """int64 [T] per-frame task_index (-1: none), or None when the data has no such column."""
+        return None if self._task_index is None else self._task_index[self._rows(i)]
+
+    def frame_tasks(self, i: int) -> Optional[list[str]]:
+        """The task string of every frame ("" where it has none), as lerobot's `item["task"]`."""
+        ti = self.task_index(i)
+        return None if ti is None else [self.tasks.get(int(k), "") for k in ti]
+
+    def timestamps(self, i: int) -> np.ndarray:
+        """float32 [T] seconds from the episode start (the `timestamp` column)."""
+        return self._timestamp[self._rows(i)]
 
     def state(self, i: int) -> Optional[np.ndarray]:
         return None if self._state is None else self._state[self._rows(i)]
@@ -124,11 +287,17 @@ class LeRobotDataset:
     def action(self, i: int) -> Optional[np.ndarray]:
         return None if self._action is None else self._action[self._rows(i)]
 
-    def _video_path(self, view: str, i: int = 0) -> Path:
+    def video_file(self, view: str, i: int) -> tuple[int, int]:
         key = IMAGE_PREFIX + view
-        chunk = self._episodes.get(f"videos/{key}/chunk_index", [0] * max(len(self), 1))[i] if len(self) else 0
-        file = self._episodes.get(f"videos/{key}/file_index", [0] * max(len(self), 1))[i] if len(self) else 0
-        return self.root / self.info.get("video_path", "").format(video_key=key, chunk_index=chunk, file_index=file)
+        return self._ep_int(f"videos/{key}/chunk_index", i), self._ep_int(f"videos/{key}/file_index", i)
+
+    def data_file(self, i: int) -> tuple[int, int]:
+        return self._ep_int("data/chunk_index", i), self._ep_int("data/file_index", i)
+
+    def _video_path(self, view: str, i: int = 0) -> Path:
+        chunk, file = self.video_file(view, i)
+        return self.root / self.info.get("video_path", "").format(video_key=IMAGE_PREFIX + view, chunk_index=chunk,
+                                                                   file_index=file)
 
     # -- frames -------------------------------------------------------------------------------
 
@@ -143,7 +312,7 @@ class LeRobotDataset:
         if any(k < 0 or k >= n for k in want):
             raise DatasetError(str(self.root), f"episode {i}.frame", f"indices must be in [0, {n}), got {want}")
         key = IMAGE_PREFIX + view
-        start = round(float(self._episodes[f"videos/{key}/from_timestamp"][i]) * self.fps)
+        start = round(float(self._ep[f"videos/{key}/from_timestamp"][i]) * self.fps)
         targets = {start + k for k in want}
         got: dict[int, np.ndarray] = {}
         path = self._video_path(view, i)
