@@ -87,7 +87,7 @@ class LatentCache:
                     continue
                 tensors = {}
                 for view in src.views:
-                    frames = resize_frames(src.ds.frames(e, view))
+                    frames = resize_frames(src.frames(e, view))
                     tensors[view] = torch.cat([self.coae.encode_uint8(frames[i:i + batch]).float().cpu()
                                                for i in range(0, len(frames), batch)])  # [T, N, C]
                 tmp = path.with_suffix(".tmp")

@@ -67,12 +67,12 @@ class TrainingData(torch.utils.data.Dataset):
     # -- frames --------------------------------------------------------------------------------
 
     def _frames(self, si: int, e: int, view: str, idx: list[int]) -> torch.Tensor:
-        ds = self.sources[si].ds
+        src = self.sources[si]  # Source.frames maps the model's view to the dataset's camera name
         if not self.keep_decoded:
-            return resize_frames(ds.frames(e, view, idx))
+            return resize_frames(src.frames(e, view, idx))
         key = (si, e, view)
         if key not in self._decoded:
-            self._decoded[key] = resize_frames(ds.frames(e, view))
+            self._decoded[key] = resize_frames(src.frames(e, view))
             while len(self._decoded) > self.keep_decoded * len(self.sources[si].views):
                 self._decoded.popitem(last=False)
         return self._decoded[key][idx]

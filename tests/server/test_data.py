@@ -22,14 +22,14 @@ SCHED = ScheduleConfig()
 
 
 def make_dataset(root: Path, episodes: int = 2, length: int = 80, size=(64, 96), lang: bool = True,
-                 actions: bool = True, seed: int = 0) -> Path:
-    """Tiny lossless aloha dataset; two instruction segments per episode."""
+                 actions: bool = True, seed: int = 0, views=SPEC.views) -> Path:
+    """Tiny lossless aloha dataset; two instruction segments per episode; cameras named `views`."""
     rng = np.random.default_rng(seed)
-    with LeRobotWriter(root, fps=30, views=SPEC.views, image_size=size, robot_type="aloha", lossless=True) as w:
+    with LeRobotWriter(root, fps=30, views=views, image_size=size, robot_type="aloha", lossless=True) as w:
         for _ in range(episodes):
             base = rng.integers(0, 200, (1, *size, 3))
             frames = {v: np.clip(base + np.arange(length)[:, None, None, None] * (i + 1) // 2, 0, 255).astype(np.uint8)
-                      for i, v in enumerate(SPEC.views)}
+                      for i, v in enumerate(views)}
             t = np.linspace(0, 1, length, dtype=np.float32)[:, None]
             state = (np.sin(6 * t + np.arange(14)) + 0.1 * rng.normal(size=(length, 14))).astype(np.float32)
             state[:, 13] = 0.5  # a constant joint: its std must become 1
@@ -113,8 +113,9 @@ def test_stage_filtering(tmp_path):
     no_act = open_sources([make_dataset(tmp_path / "noact", episodes=1, actions=False)])
     args = (cfg.schedule, compute_norm_stats(no_lang), cfg.embodiments)
     assert len(TrainingData(no_lang, "idm", *args)) > 0
-    with pytest.raises(NoUsableSamples, match="instruction segments"):
+    with pytest.raises(NoUsableSamples, match="instruction segments") as e:
         TrainingData(no_lang, "svp", *args)
+    assert "shorter than" not in str(e.value)  # the 80-frame episode is long enough: not the reason
     assert len(TrainingData(no_act, "svp", *args)) > 0
     with pytest.raises(NoUsableSamples, match="action"):
         TrainingData(no_act, "idm", *args)
@@ -169,3 +170,28 @@ def test_latent_cache_invalidated_when_coae_changes(tmp_path):
     assert changed.key != cache.key and not changed.is_complete()
     changed.build()
     assert changed.is_complete() and not cache.dir.exists()  # the stale cache is removed
+
+
+def test_short_episodes_are_named_only_when_they_are_the_reason(tmp_path):
+    cfg = get_preset("debug")
+    short = open_sources([make_dataset(tmp_path / "short", episodes=1, length=40)])
+    with pytest.raises(NoUsableSamples, match="1 of 1 episodes are shorter than 55 frames") as e:
+        TrainingData(short, "svp", cfg.schedule, compute_norm_stats(short), cfg.embodiments)
+    assert "instruction segments" not in str(e.value)
+
+
+def test_aloha_camera_aliases_map_to_view_slots(tmp_path):
+    """lerobot's ALOHA camera names (embodiments.py view_aliases) feed the model's view slots."""
+    cfg = get_preset("debug")
+    cams = ("cam_high", "cam_left_wrist", "cam_right_wrist")
+    (src,) = open_sources([make_dataset(tmp_path / "cams", episodes=1, views=cams)])
+    assert src.view_keys == dict(zip(SPEC.views, cams))
+    assert np.array_equal(src.frames(0, "left_wrist", [1, 4]), src.ds.frames(0, "cam_left_wrist", [1, 4]))
+    data = TrainingData([src], "svp", cfg.schedule, compute_norm_stats([src]), cfg.embodiments)
+    s = data[(0, 0)]
+    p = data.plan(0, 0)
+    for vi, (view, cam) in enumerate(zip(SPEC.views, cams)):
+        assert torch.equal(s["frames"][vi], resize_frames(src.ds.frames(0, cam, p["frames"])))
+    # a folder with neither name of a view fails naming both
+    with pytest.raises(DatasetError, match=r"features.observation.images.top.*'top' or 'cam_high'"):
+        open_sources([make_dataset(tmp_path / "partial", episodes=1, views=("cam_low",) + cams[1:])])
