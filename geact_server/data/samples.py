@@ -104,15 +104,18 @@ def build_index(sources, stage: str, cfg: SampleConfig, schedule: ScheduleConfig
         if "actions" in needs and not ds.has_action:
             why.append(f"{ds.root}: no '{'action'}' feature (stage {stage} needs recorded actions)")
             continue
-        n_lang = 0
+        n_lang = n_short = 0
         for e in range(len(ds)):
             segs = sorted(ds.segments(e), key=lambda s: s.start)
             n_lang += bool(segs)
-            for f0, seg in episode_items(ds.length(e), segs, stage, cfg, schedule):
-                rows.append((si, e, f0, seg))
+            items = episode_items(ds.length(e), segs, stage, cfg, schedule)
+            n_short += stage != "coae" and ds.length(e) < min_clip(schedule) + 1
+            rows.extend((si, e, f0, seg) for f0, seg in items)
         if "instructions" in needs and n_lang == 0:
             why.append(f"{ds.root}: 0 of {len(ds)} episodes have instruction segments (stage {stage} needs them)")
+        if n_short:  # only said when it is (part of) the reason
+            why.append(f"{ds.root}: {n_short} of {len(ds)} episodes are shorter than {min_clip(schedule) + 1} frames "
+                       f"and cannot hold a clip")
     if not rows:
-        short = f"episodes shorter than {min_clip(schedule) + 1} frames cannot hold a clip" if stage != "coae" else ""
-        raise NoUsableSamples(f"stage {stage!r}: no usable samples. " + "; ".join(why + ([short] if short else [])))
+        raise NoUsableSamples(f"stage {stage!r}: no usable samples. " + "; ".join(why))
     return np.asarray(rows, dtype=np.int64)
