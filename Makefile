@@ -7,7 +7,7 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test setup sysdeps bench models checkpoint clean
+.PHONY: demo test setup sysdeps bench models checkpoint clean lerobot-check lerobot-setup lerobot-fixture
 
 demo: setup
 	$(BIN)/python -m scripts.demo
@@ -47,5 +47,37 @@ bench: setup
 models: setup
 	$(BIN)/geact models --preset paper
 
+# LeRobot interoperability, checked with the lerobot package itself (docs/training.md, "LeRobot
+# datasets"). lerobot 0.7 needs Python >= 3.12 and its own torch (PyPI's CUDA build, ~5.4 GB, run on
+# the CPU), so it lives in a separate .venv-lerobot, never in .venv. The check: a dataset from
+# `robot_client record` loads with lerobot's LeRobotDataset, and one written by lerobot's
+# create/add_frame/save_episode reads with our reader and trains with `geact train`.
+LEROBOT_VENV    := .venv-lerobot
+LEROBOT_VERSION ?= 0.7.1
+# the first Python >= 3.12 that runs (a pyenv shim may exist and still refuse: "command not found")
+LEROBOT_PYTHON  ?= $(shell for p in python3.12 python3.13 /root/.pyenv/versions/3.12*/bin/python3 \
+                     /root/.pyenv/versions/3.13*/bin/python3; do \
+                     $$p -c 'import sys; assert sys.version_info >= (3, 12)' 2>/dev/null && { echo $$p; break; }; \
+                   done)
+LEROBOT_STAMP   := $(LEROBOT_VENV)/.lerobot-$(LEROBOT_VERSION)
+
+lerobot-setup: $(LEROBOT_STAMP)
+
+$(LEROBOT_STAMP):
+	@test -n "$(LEROBOT_PYTHON)" || { echo "lerobot $(LEROBOT_VERSION) needs Python >= 3.12: none found" \
+	  "(set LEROBOT_PYTHON=/path/to/python3.12)"; exit 1; }
+	test -x $(LEROBOT_VENV)/bin/python || $(LEROBOT_PYTHON) -m venv $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/pip install -q --disable-pip-version-check 'lerobot[dataset]==$(LEROBOT_VERSION)'
+	touch $(LEROBOT_STAMP)
+
+lerobot-check: setup lerobot-setup
+	$(BIN)/python -m pytest -q -rs tests/interop
+
+# Rewrite tests/fixtures/lerobot_aloha (+ .expected.npz: what lerobot's LeRobotDataset reads of it).
+lerobot-fixture: lerobot-setup
+	rm -rf tests/fixtures/lerobot_aloha
+	HF_HUB_OFFLINE=1 $(LEROBOT_VENV)/bin/python tests/interop/lerobot_side.py write tests/fixtures/lerobot_aloha \
+	  tests/fixtures/lerobot_aloha.expected.npz --frame-stride 60
+
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) $(LEROBOT_VENV) .pytest_cache

@@ -137,7 +137,7 @@ FIXTURE_V0 = Path(__file__).parents[1] / "fixtures" / "geact_writer_v0"
 
 
 def _v0_episode(ep, t):
-    """The content of tests/fixtures/geact_writer_v0 (see its README.md)."""
+    """The content of tests/fixtures/geact_writer_v0 (see tests/fixtures/README.md)."""
     size, views = (24, 32), ("top", "left_wrist", "right_wrist")
     y, x = np.mgrid[0:size[0], 0:size[1]]
     k = np.arange(t)[:, None, None]
