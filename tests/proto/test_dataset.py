@@ -250,3 +250,21 @@ def test_columns_read_as_numpy_from_fixed_and_variable_lists():
     assert np.array_equal(column_numpy(fixed.slice(2), "x", "f"), a[2:])
     with pytest.raises(DatasetError, match=r"x\[row 1\]"):
         column_numpy(pa.table({"x": pa.array([[1.0, 2.0], [3.0]])}), "x", "f")
+
+
+def test_reads_only_the_columns_it_needs(written):
+    """Extra data columns (another feature, images stored inline) and extra list-typed episode
+    columns are neither loaded nor converted: a ragged one would fail the NumPy conversion."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root, eps = written
+    data = next((root / "data").rglob("*.parquet"))
+    t = pq.read_table(data)
+    pq.write_table(t.append_column("observation.effort", pa.array([[1.0] * (i % 3) for i in range(t.num_rows)])), data)
+    ep_file = root / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    e = pq.read_table(ep_file)
+    pq.write_table(e.append_column("stats/action/mean", pa.array([[0.0], [0.0, 1.0]]))
+                   .append_column("language", pa.array([["a"], []])), ep_file)
+    ds = LeRobotReader(root)
+    assert np.array_equal(ds.state(1), eps[1].state) and ds.segments(1) == eps[1].segments

@@ -126,20 +126,22 @@ class LeRobotReader:
     # -- loading ------------------------------------------------------------------------------
 
     @staticmethod
-    def _read_parquet(path: Path, required: Sequence[str], skip_prefix: str = ""):
+    def _read_parquet(path: Path, required: Sequence[str], keep=lambda c: True):
+        """The columns of `path` that `keep` accepts (required ones always), as an Arrow table."""
         import pyarrow.parquet as pq
 
         if not path.is_file():
             raise DatasetError(str(path), "file", "missing")
         try:
             cols = pq.read_schema(path).names
-            table = pq.read_table(path, columns=[c for c in cols if not (skip_prefix and c.startswith(skip_prefix))])
+            missing = [c for c in required if c not in cols]
+            if missing:
+                raise DatasetError(str(path), missing[0], f"column missing (has {cols})")
+            return pq.read_table(path, columns=[c for c in cols if c in required or keep(c)])
+        except DatasetError:
+            raise
         except Exception as e:  # pyarrow raises several types for truncated/corrupt files
             raise DatasetError(str(path), "parquet", f"unreadable ({type(e).__name__}: {e})") from None
-        missing = [c for c in required if c not in table.column_names]
-        if missing:
-            raise DatasetError(str(path), missing[0], f"column missing (has {table.column_names})")
-        return table
 
     def _read_episodes(self) -> None:
         import pyarrow as pa
@@ -148,8 +150,8 @@ class LeRobotReader:
         files = sorted(folder.glob("chunk-*/file-*.parquet"))
         if not files:
             raise DatasetError(str(folder), "files", "no chunk-*/file-*.parquet found")
-        # lerobot stores per-episode stats as hundreds of `stats/...` columns: not needed here
-        table = pa.concat_tables([self._read_parquet(f, EPISODE_COLUMNS, skip_prefix="stats/") for f in files],
+        # only what locating an episode needs (lerobot adds hundreds of `stats/...` columns)
+        table = pa.concat_tables([self._read_parquet(f, EPISODE_COLUMNS, keep=self._episode_column) for f in files],
                                  promote_options="default")
         order = np.argsort(column_numpy(table, "episode_index", str(folder)), kind="stable")
         table = table.take(pa.array(order))
@@ -160,6 +162,10 @@ class LeRobotReader:
         self._ep_tasks = table.column("tasks").to_pylist() if "tasks" in table.column_names else None
         if len(np.unique(self._ep["episode_index"])) != len(order):
             raise DatasetError(str(folder), "episode_index", "duplicate episode indices")
+
+    @staticmethod
+    def _episode_column(name: str) -> bool:
+        return name in ("segments", "tasks") or name.startswith(("data/", "videos/", "meta/episodes/"))
 
     def _ep_int(self, col: str, i: int, default: int = 0) -> int:
         return int(self._ep[col][i]) if col in self._ep else default
@@ -186,7 +192,7 @@ class LeRobotReader:
                 paths = [self.root / self.info["data_path"].format(chunk_index=k[0], file_index=k[1])]
             first = start
             for p in paths:
-                t = self._read_parquet(p, need)
+                t = self._read_parquet(p, need, keep=lambda c: c == "task_index")  # not other features
                 parts.append({c: column_numpy(t, c, str(p)) for c in need + ("task_index",) if c in t.column_names})
                 self._data_files.append((p, start, start + t.num_rows))
                 start += t.num_rows
