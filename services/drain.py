@@ -1,7 +1,7 @@
 """A Zenoh subscriber drained by one daemon thread.
 
 Python-callback subscribers hang the interpreter at exit when not closed and run on Zenoh's own
-threads (DESIGN.md section 3), so every subscriber here is a FIFO channel that one thread of
+threads (docs/design.md section 3), so every subscriber here is a FIFO channel that one thread of
 ours reads until the subscriber is undeclared.
 """
 

@@ -2,7 +2,7 @@
 
 Threads, and why:
   * one receiver thread per channel queryable (a callback queryable serves one query at a time
-    and hangs the interpreter at exit, DESIGN.md section 3): it decodes and checks the request
+    and hangs the interpreter at exit, docs/design.md section 3): it decodes and checks the request
     and answers bad ones at once with a typed error, so one bad request never costs a batch;
   * one compute thread: the model is not re-entrant and torch already uses its own threads;
     it takes batches from the Batcher and answers every query it took (never a silent reply).

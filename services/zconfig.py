@@ -1,6 +1,6 @@
 """Zenoh session configuration: one builder for every process (gateway, workers, launcher, tests).
 
-Why each setting (DESIGN.md section 3, "Serving facts"):
+Why each setting (docs/design.md section 3, "Serving facts"):
   * peer mode with multicast AND gossip scouting off: Docker and many lab networks have no
     multicast, and gossip would make peers discover (and dial) each other's ephemeral ports;
     explicit `tcp/127.0.0.1:PORT` endpoints make the topology exactly what was asked for;
@@ -23,7 +23,7 @@ from typing import Iterator, Literal
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 SHM_POOL_BYTES = 128 * 1024 * 1024
 # A busy pure-Python thread (the batcher, uvicorn) otherwise holds the GIL for 5 ms slices and
-# inflates a 0.3 ms Zenoh round trip to ~10 ms (measured, DESIGN.md section 3).
+# inflates a 0.3 ms Zenoh round trip to ~10 ms (measured, docs/design.md section 3).
 SWITCH_INTERVAL_S = 0.0005
 
 Mode = Literal["peer", "router", "client"]
@@ -88,7 +88,7 @@ def build_config(s: ZenohSettings):
 @contextmanager
 def open_session(s: ZenohSettings) -> Iterator[object]:
     """A session that is always closed: an unclosed session with declared entities hangs the
-    interpreter at exit (DESIGN.md section 3)."""
+    interpreter at exit (docs/design.md section 3)."""
     import zenoh
 
     sys.setswitchinterval(SWITCH_INTERVAL_S)

@@ -1,4 +1,4 @@
-"""Query/reply over Zenoh with the two failure modes made typed (DESIGN.md section 3):
+"""Query/reply over Zenoh with the two failure modes made typed (docs/design.md section 3):
 a `get` with zero replies means no worker answers the key (StageUnavailable), a "Timeout"
 error reply (or nothing before the deadline) means the worker stalled (StageTimeout).
 

@@ -1,6 +1,6 @@
 """Multi-head attention written by hand so that forward-mode AD (the MeanFlow JVP) works through it.
 
-DESIGN.md section 2: torch 2.13's default SDPA dispatch, its flash backend and nn.MultiheadAttention
+docs/design.md section 2: torch 2.13's default SDPA dispatch, its flash backend and nn.MultiheadAttention
 raise under forward-mode AD, and MultiheadAttention's eval fast path ignores a forced MATH backend.
 So attention is our own module: it calls SDPA normally, and inside `jvp_safe_attention()` it
 switches to the MATH backend (or einsum), which supports JVPs on CPU and CUDA.

@@ -1,7 +1,7 @@
 """Transformer pieces shared by the SVP and the IDM: sinusoidal time embedders and adaLN-single blocks.
 
 adaLN-single (PixArt-alpha / LTX-Video): one shared MLP maps the conditioning vector to 6*D
-modulation values and every block adds its own learned 6xD table. DESIGN.md's parameter
+modulation values and every block adds its own learned 6xD table. docs/design.md's parameter
 arithmetic shows this is the only block design that lands on the paper's 2.51B (SVP) and 0.56B
 (IDM); per-block adaLN-zero would give 3.36B.
 """

@@ -2,7 +2,7 @@
 
 Self-attention over [proprio token, 52 dense, 2 sparse] action tokens; cross-attention whose K/V
 are projected directly from the CoAE latent tokens of the current and predicted frames (this is
-what lands the paper's 0.56B at 28 x 1152, DESIGN.md); flow time + a learned embodiment embedding
+what lands the paper's 0.56B at 28 x 1152, docs/design.md); flow time + a learned embodiment embedding
 enter through adaLN-single. The IDM never sees the instruction (section 3.4.1).
 """
 

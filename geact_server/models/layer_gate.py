@@ -15,7 +15,7 @@ class LayerGate(nn.Module):
         super().__init__()
         self.num_states = num_states
         # Per-layer norm before pooling: the last state comes after the VLM's final norm and has
-        # very different statistics from the others (DESIGN.md section 2).
+        # very different statistics from the others (docs/design.md section 2).
         self.layer_norm = nn.LayerNorm(vlm_dim, elementwise_affine=False, eps=1e-6)
         self.gate = nn.Sequential(nn.Linear(vlm_dim, hidden), nn.SiLU(), nn.Linear(hidden, 1))
         self.layer_bias = nn.Parameter(torch.zeros(num_states))  # content-independent layer prior

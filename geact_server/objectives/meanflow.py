@@ -2,7 +2,7 @@
 
 One step = a no-grad pass for the v-head tangent, a no-grad JVP pass through trunk + u only, then
 the grad pass that returns u and v. The correction (t - r) du/dt is detached anyway (eq. 14), so
-the JVP needs no graph (DESIGN.md measured 3.4x time / 3.0x memory for a JVP with grad through
+the JVP needs no graph (docs/design.md measured 3.4x time / 3.0x memory for a JVP with grad through
 it); doing it first keeps its activations apart from the grad pass's saved graph.
 """
 

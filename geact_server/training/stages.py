@@ -8,7 +8,7 @@ which is what makes DDP gradients equal the single-process gradients on the same
 (cotrain calls `kaso_step`, which draws from one generator; its state is checkpointed.)
 
 DDP: svp and idm wrap a *loss module* in DDP; inside it, meanflow_loss's no-grad JVP pass runs on
-the unwrapped SVP (DESIGN.md: torch.func.jvp through DDP skips the sync or fails). coae (two
+the unwrapped SVP (docs/design.md: torch.func.jvp through DDP skips the sync or fails). coae (two
 networks, two optimizers) and cotrain (three backward passes on the raw modules inside
 kaso_step) all-reduce gradients by hand after backward, which is the same average DDP computes.
 """

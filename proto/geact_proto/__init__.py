@@ -1,7 +1,7 @@
 """geact_proto: the GE-Act wire contract (schemas, tensor codec, embodiments, Zenoh keys). No torch.
 
 Depends on numpy, msgpack and pydantic only (ml_dtypes optional, for bfloat16), so a robot can
-install it alone (DESIGN.md section 5.4).
+install it alone (docs/design.md section 5.4).
 """
 
 from geact_proto.codec import (ARRAY_EXT_CODE, DEFAULT_MAX_BYTES, DTYPE_NAMES, decode_array, encode_array,

@@ -1,6 +1,6 @@
 """Tensor codec on msgpack: numpy arrays travel as (dtype name, shape, raw little-endian bytes).
 
-Why this format (DESIGN.md section 3, "Wire"):
+Why this format (docs/design.md section 3, "Wire"):
   * never pickle: a pickled payload is remote code execution (LeRobot's gRPC mistake);
   * dtype goes BY NAME because bfloat16 has no numpy dtype string (it is '<V2'); the receiver
     rebuilds it with ml_dtypes (or torch) from the name;

@@ -12,7 +12,7 @@ from typing import Final
 PROTOCOL_VERSION: Final[str] = "geact.v1"
 
 # (H, W) of every camera view: the CoAE downsamples 64x, so a 256x384 frame is a 4x6 = 24-token
-# latent grid (DESIGN.md section 2).
+# latent grid (docs/design.md section 2).
 IMAGE_SIZE: Final[tuple[int, int]] = (256, 384)
 
 # Schedule (N_d, N_s, H) = (4, 2, 52) (eq. 6): one dense action per control step up to frame 52,

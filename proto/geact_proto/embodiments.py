@@ -1,7 +1,7 @@
 """Embodiments the model serves: joint layout, camera views, and the 32-d padding contract.
 
 One IDM serves every robot by zero-padding actions and proprio to MAX_ACTION_DIM (paper sec. 3,
-DESIGN.md section 2): the dof and joint order here define which of the 32 dims are real. The
+docs/design.md section 2): the dof and joint order here define which of the 32 dims are real. The
 order of `views` is the model's view-slot order (the SVP's view modulation is indexed by slot),
 so it must never be reordered for an existing embodiment.
 """
@@ -122,7 +122,7 @@ _ENTRIES: tuple[Embodiment, ...] = (
         joint_names=_arm("left", _VIPERX) + _arm("right", _VIPERX),
         view_aliases=(("cam_high", "top"), ("cam_left_wrist", "left_wrist"), ("cam_right_wrist", "right_wrist")),
         description="Bimanual ALOHA, two ViperX arms (6 joints + gripper each); the MuJoCo sim "
-                    "robot (gym-aloha MJCF, DESIGN.md section 3)."),
+                    "robot (gym-aloha MJCF, docs/design.md section 3)."),
     Embodiment(
         name="g1-op", dof=16, views=_AGIBOT_VIEWS,
         joint_names=_arm("left", _AGIBOT) + _arm("right", _AGIBOT),

@@ -1,4 +1,4 @@
-"""One error envelope for every hop: worker -> gateway -> HTTP client (DESIGN.md section 5.7)."""
+"""One error envelope for every hop: worker -> gateway -> HTTP client (docs/design.md section 5.7)."""
 
 from __future__ import annotations
 
@@ -96,7 +96,7 @@ class Unauthenticated(ProtocolError):
 
 
 class StageUnavailable(ProtocolError):
-    """No live worker serves a stage (a Zenoh get with zero replies, DESIGN.md section 3)."""
+    """No live worker serves a stage (a Zenoh get with zero replies, docs/design.md section 3)."""
 
     code = ErrorCode.UNAVAILABLE
 

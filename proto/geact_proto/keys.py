@@ -36,7 +36,7 @@ WORKER_STAGES: Final[Mapping[str, tuple[Stage, ...]]] = MappingProxyType({
     "idm": (Stage.IDM,),
 })
 
-# The one place the order of a /act request is written (DESIGN.md section 5.5). GROUNDING and
+# The one place the order of a /act request is written (docs/design.md section 5.5). GROUNDING and
 # ENCODE are independent and may run concurrently; DECODE is off the action path and runs only
 # when a caller asks for predicted frames.
 PIPELINE: Final[tuple[Stage, ...]] = (Stage.GROUNDING, Stage.ENCODE, Stage.PLAN, Stage.IDM)

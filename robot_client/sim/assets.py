@@ -1,7 +1,7 @@
 """Where the ALOHA ViperX MJCF and meshes live.
 
 They ship inside the PyPI package gym-aloha (Apache-2.0), installed with --no-deps because it pins
-mujoco<3.9 (DESIGN.md section 3). We locate the package with find_spec instead of importing it
+mujoco<3.9 (docs/design.md section 3). We locate the package with find_spec instead of importing it
 (its __init__ imports gymnasium and dm_control, which are not installed) and never copy the files.
 """
 

@@ -164,7 +164,7 @@ class SimEnv:
         if self._renderer is None:
             h, w = IMAGE_SIZE
             self._renderer = mujoco.Renderer(self.model, height=h, width=w)
-            # Shadows cost ~35 ms per view on llvmpipe (DESIGN.md section 3).
+            # Shadows cost ~35 ms per view on llvmpipe (docs/design.md section 3).
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         return self._renderer

@@ -1,4 +1,4 @@
-"""The one table of tasks; a wrong name fails with the closest match (DESIGN.md section 5.2)."""
+"""The one table of tasks; a wrong name fails with the closest match (docs/design.md section 5.2)."""
 
 from __future__ import annotations
 

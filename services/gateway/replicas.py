@@ -1,4 +1,4 @@
-"""Which workers are alive, per stage, from their liveliness tokens (DESIGN.md section 3), and
+"""Which workers are alive, per stage, from their liveliness tokens (docs/design.md section 3), and
 which replica gets the next request: fewest in flight, then round robin; a replica that just
 failed is tried last for a few seconds (its token may outlive it by a lease period)."""
 

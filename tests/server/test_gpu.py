@@ -28,7 +28,7 @@ def test_paper_svp_one_step_on_cuda_passes_conditioning_through():
 
 
 def test_paper_meanflow_step_runs_on_cuda_with_math_attention():
-    """On CUDA only the MATH SDPA path is JVP-safe (DESIGN.md); the loss must run and backprop."""
+    """On CUDA only the MATH SDPA path is JVP-safe (docs/design.md); the loss must run and backprop."""
     svp, cfg = _paper_svp()
     b = 1
     z = torch.randn(b, cfg.views, cfg.frames, cfg.tokens_per_frame, cfg.latent_channels, device="cuda",

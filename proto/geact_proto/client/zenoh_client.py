@@ -2,7 +2,7 @@
 WireError) from its action key. No HTTP involved; the same typed failures as HttpPolicyClient.
 
 Sessions are always closed (a session left open with a subscriber hangs the interpreter at exit,
-DESIGN.md section 3); use the client as a context manager or call close().
+docs/design.md section 3); use the client as a context manager or call close().
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Wire schemas for every hop (DESIGN.md section 1); the mechanism lives in `_base.WireModel`."""
+"""Wire schemas for every hop (docs/design.md section 1); the mechanism lives in `_base.WireModel`."""
 
 from geact_proto.schemas._base import WireModel, WirePart, is_error_reply, new_request_id, raise_if_error
 from geact_proto.schemas.action import ActionChunk

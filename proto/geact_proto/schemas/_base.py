@@ -3,7 +3,7 @@
 Two deliberate choices:
   * every construction failure surfaces as ValidationFailure (field / expected / received), never
     as pydantic's ValidationError, so gateway, worker and client handle one error type and the
-    envelope carries the field path (DESIGN.md section 5.7);
+    envelope carries the field path (docs/design.md section 5.7);
   * `from_wire` first checks for an error reply ({"error": envelope}) and re-raises it as the
     typed ProtocolError, so `PlanResult.unpackb(reply)` raises with the worker's own message.
 """

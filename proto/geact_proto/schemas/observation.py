@@ -1,4 +1,4 @@
-"""What a robot sends per re-plan: all views, proprio and the instruction (DESIGN.md section 1).
+"""What a robot sends per re-plan: all views, proprio and the instruction (docs/design.md section 1).
 
 This is the one message that crosses the trust boundary (robot -> gateway), so it is checked
 completely at construction: a wrong view set or image size would otherwise surface deep inside

@@ -1,6 +1,6 @@
 """Gateway <-> worker messages, one request/result pair per Stage (keys.Stage).
 
-Shapes follow DESIGN.md section 1 (V views, N latent tokens per frame, C latent channels,
+Shapes follow docs/design.md section 1 (V views, N latent tokens per frame, C latent channels,
 L+1 VLM hidden states over S text-span tokens of width d). N, C, L, S, d are bound from the
 tensors rather than fixed, so small/debug presets travel the same schema; what is fixed by the
 paper (1 conditioning frame, 6 predicted frames, 52 + 2 actions) is enforced.
@@ -8,7 +8,7 @@ paper (1 conditioning frame, 6 predicted frames, 52 + 2 actions) is enforced.
 Inner-hop images are only required to be uint8 [H, W, 3]: the gateway already held the
 Observation to IMAGE_SIZE, and a worker's model checks its own input resolution.
 Every result carries the worker's own `timing_ms` so the gateway can report per-stage compute
-time apart from transport time (DESIGN.md section 5.8).
+time apart from transport time (docs/design.md section 5.8).
 """
 
 from __future__ import annotations
