@@ -54,8 +54,7 @@ def main() -> None:
         sys.exit(f"--arms: expected names from {list(ARMS)}, got {bad}")
     cfg = RECIPES.get(a.recipe)
     root = a.out / "ablations"
-    runner = RecipeRun(cfg, root)  # children's logs under <out>/ablations/logs
-    runner.data_dirs = lambda: [str(a.out / "data" / t) for t in cfg.tasks]  # the recipe's recordings
+    runner = RecipeRun(cfg, root, data_root=a.out / "data")  # the recipe's recordings; logs in ablations/logs
     old = {s: signal.signal(s, runner.on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     bar = Bars(cfg, True, {})
     summary_file = root / "summary.json"
@@ -71,21 +70,13 @@ def main() -> None:
             bar.start(arm)
             if arm == "action-only":
                 init = action_only_init(a.out) if not (arm_dir / "init").is_dir() else arm_dir / "init"
-                argv = runner.train_argv("idm", cfg.idm, init, cache=False)
-                argv[argv.index("--out") + 1] = str(arm_dir / "idm")
-                argv += ["--latent-cache", str(a.out / "cache")]
-                if (arm_dir / "idm" / "latest.json").is_file() and "--resume" not in argv:
-                    argv.append("--resume")
+                argv = runner.train_argv("idm", cfg.idm, init, cache=a.out / "cache", out=arm_dir / "idm")
                 runner.wait([runner.spawn(f"{arm}-idm", argv, threads=2)], bar)
                 merge(a.out / "svp", arm_dir / "idm", arm_dir / "pretrained")
                 run = arm_dir / "pretrained"
             else:
-                argv = runner.train_argv("cotrain", cfg.cotrain, a.out / "pretrained", cache=False)
-                argv[argv.index("--out") + 1] = str(arm_dir / "cotrain")
-                argv[argv.index("--variant") + 1] = arm
-                argv += ["--latent-cache", str(a.out / "cache")]
-                if (arm_dir / "cotrain" / "latest.json").is_file() and "--resume" not in argv:
-                    argv.append("--resume")
+                argv = runner.train_argv("cotrain", cfg.cotrain, a.out / "pretrained", cache=a.out / "cache",
+                                         out=arm_dir / "cotrain", variant=arm)
                 runner.wait([runner.spawn(f"{arm}-cotrain", argv, threads=2)], bar)
                 run = arm_dir / "cotrain"
             export(run, arm_dir / "checkpoint")

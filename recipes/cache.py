@@ -16,12 +16,12 @@ def main() -> None:
     a = ap.parse_args()
     from geact_server.checkpoint import load_policy
     from geact_server.data import LatentCache, open_sources
-    from geact_server.training.loop import _Bar, resolve_checkpoint
+    from geact_server.training.loop import CountBar, resolve_checkpoint
 
     torch.set_grad_enabled(False)
     policy = load_policy(resolve_checkpoint(a.checkpoint), components=("coae",))
     cache = LatentCache(a.cache, policy.coae, open_sources(a.data))
-    with _Bar("latent cache", "episodes") as bar:
+    with CountBar("latent cache", "episodes") as bar:
         cache.build(progress=bar.update)
     print(f"latent cache complete: {cache.dir}", flush=True)
 

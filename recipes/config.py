@@ -6,7 +6,7 @@ evaluate. `geact recipe NAME` runs one (recipes/run.py); the numbers are measure
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 
 from geact_server.registry import Registry
 from geact_server.validation import require
@@ -47,7 +47,6 @@ class RecipeConfig:
     eval_episodes: int = 20  # per task, on seeds 0.. (recording uses seeds >= RECORD_SEED_BASE)
     eval_seed: int = 0
     jobs: int = 2  # processes run side by side (recording; svp || idm); 2 cores here
-    notes: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
         require(self.episodes >= 1, "RecipeConfig", "episodes", ">= 1", self.episodes)

@@ -5,23 +5,15 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import subprocess
 import sys
 import threading
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def evaluate(checkpoint: str, suite: str, episodes: int, seed: int, out: str, tasks: list[str] = ()) -> int:
-    from services.launcher import ServeSettings, Stack
+    from services.launcher import Stack, loopback_settings
 
-    stack = Stack(ServeSettings(checkpoint=checkpoint, http_port=free_port(),
-                                zenoh_listen=f"tcp/127.0.0.1:{free_port()}"))
+    stack = Stack(loopback_settings(checkpoint=checkpoint))
     try:
         stack.start()
         if not stack.wait_ready(threading.Event()):

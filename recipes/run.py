@@ -59,7 +59,8 @@ class RecipeRun:
     cfg: RecipeConfig
     out: Path
     resume: bool = False
-    device: str = "cpu"
+    device: str = "cpu"  # cpu: children see no GPU; cuda: trainers use the first visible GPU
+    data_root: Optional[Path] = None  # where <task>/ datasets live (default <out>/data)
     live: bool = True  # rich progress on a terminal; log lines otherwise
     children: list[Child] = field(default_factory=list)
     stop_signal: int = 0
@@ -86,9 +87,12 @@ class RecipeRun:
 
     # ------------------------------------------------------------------ children
     def env(self, threads: int) -> dict:
-        return dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads),
-                    MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1",
-                    PYTHONUNBUFFERED="1")
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads),
+                   MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1",
+                   PYTHONUNBUFFERED="1")
+        if self.device == "cpu":  # the trainers pick CUDA whenever they see it
+            env["CUDA_VISIBLE_DEVICES"] = ""
+        return env
 
     def spawn(self, name: str, argv: list[str], threads: int,
               progress: Callable[[], tuple[int, int]] = lambda: (0, 0)) -> Child:
@@ -142,7 +146,7 @@ class RecipeRun:
 
     # ------------------------------------------------------------------ steps
     def data_dirs(self) -> list[str]:
-        return [str(self.out / "data" / t) for t in self.cfg.tasks]
+        return [str((self.data_root or self.out / "data") / t) for t in self.cfg.tasks]
 
     def step_record(self, state: dict, bar) -> None:
         from robot_client.seeds import RECORD_SEED_BASE
@@ -174,8 +178,10 @@ class RecipeRun:
                                    .get("episodes", []) for t in self.cfg.tasks}
         self.save_state(state)
 
-    def train_argv(self, stage: str, run: StageRun, init: Optional[Path], cache: bool) -> list[str]:
-        out = self.out / stage
+    def train_argv(self, stage: str, run: StageRun, init: Optional[Path], cache: Optional[Path],
+                   out: Optional[Path] = None, variant: Optional[str] = None) -> list[str]:
+        """`geact train STAGE ...` into `out` (default <out>/<stage>), resuming it when it has a checkpoint."""
+        out = out or self.out / stage
         argv = [sys.executable, "-m", "geact_server.cli", "train", stage, "--preset", self.cfg.preset,
                 "--out", str(out), "--steps", str(run.steps), "--batch", str(run.batch), "--lr", str(run.lr),
                 "--warmup", str(run.warmup), "--no-progress", "--log-every", "10", "--ckpt-every", "100000",
@@ -184,15 +190,15 @@ class RecipeRun:
             argv += ["--data", d]
         if init is not None:
             argv += ["--init", str(init)]
-        if cache:
-            argv += ["--latent-cache", str(self.out / "cache")]
+        if cache is not None:
+            argv += ["--latent-cache", str(cache)]
         if stage == "cotrain":
-            argv += ["--variant", self.cfg.variant]
+            argv += ["--variant", variant or self.cfg.variant]
         if (out / "latest.json").is_file():
             argv.append("--resume")
         return argv
 
-    def train(self, stages: list[tuple[str, StageRun, Optional[Path], bool]], bar) -> None:
+    def train(self, stages: list[tuple[str, StageRun, Optional[Path], Optional[Path]]], bar) -> None:
         threads = max(1, 2 // len(stages))
         kids = [self.spawn(s, self.train_argv(s, run, init, cache), threads=threads,
                            progress=_train_progress(self.out / s / "log.jsonl", run.steps))
@@ -214,7 +220,7 @@ class RecipeRun:
 
         merge(self.out / "svp", self.out / "idm", self.out / "pretrained")
 
-    def step_export(self, state: dict) -> None:
+    def step_export(self) -> None:
         from recipes.checkpoints import export
 
         export(self.out / "cotrain", self.out / "checkpoint")
@@ -223,7 +229,7 @@ class RecipeRun:
         argv = [sys.executable, "-m", "recipes.evaluate", "--checkpoint", str(self.out / "checkpoint"),
                 "--suite", self.cfg.eval_suite, "--episodes", str(self.cfg.eval_episodes),
                 "--seed", str(self.cfg.eval_seed), "--out", str(self.out / "eval")]
-        for t in self.cfg.tasks if self.cfg.eval_suite == "tasks" else ():
+        for t in self.cfg.tasks:  # only what was trained (all six pick tasks by default)
             argv += ["--task", t]
         self.wait([self.spawn("eval", argv, threads=2)], bar)
         from recipes.checkpoints import write_model_card
@@ -264,11 +270,12 @@ class RecipeRun:
         if step == "record":
             self.step_record(state, bar)
         elif step == "coae":
-            self.train([("coae", c.coae, None, False)], bar)
+            self.train([("coae", c.coae, None, None)], bar)
         elif step == "cache":
             self.step_cache(bar)
         elif step == "svp+idm":
-            jobs = [("svp", c.svp, self.out / "coae", True), ("idm", c.idm, self.out / "coae", True)]
+            cache = self.out / "cache"
+            jobs = [("svp", c.svp, self.out / "coae", cache), ("idm", c.idm, self.out / "coae", cache)]
             if c.jobs >= 2:
                 self.train(jobs, bar)
             else:
@@ -277,9 +284,9 @@ class RecipeRun:
         elif step == "merge":
             self.step_merge()
         elif step == "cotrain":
-            self.train([("cotrain", c.cotrain, self.out / "pretrained", True)], bar)
+            self.train([("cotrain", c.cotrain, self.out / "pretrained", self.out / "cache")], bar)
         elif step == "export":
-            self.step_export(state)
+            self.step_export()
         elif step == "eval":
             self.step_eval(state, bar)
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -25,15 +24,9 @@ TASK = "pick-red-cube-left"
 SEED = 0  # evaluation seeds are < RECORD_SEED_BASE (robot_client/seeds.py): never a training scene
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def main() -> int:
     from geact_server.checkpoint import shipped_checkpoint
-    from services.launcher import ServeSettings, Stack
+    from services.launcher import Stack, loopback_settings
 
     ckpt = shipped_checkpoint()
     if ckpt:
@@ -41,8 +34,7 @@ def main() -> int:
     else:
         print("[demo] no checkpoint under ./checkpoints: serving the `small` preset with RANDOM weights "
               "(the arms will move meaninglessly; train one with `geact train ...` to see behaviour)")
-    settings = ServeSettings(preset=None if ckpt else "small", checkpoint=str(ckpt) if ckpt else None,
-                             http_port=free_port(), zenoh_listen=f"tcp/127.0.0.1:{free_port()}")
+    settings = loopback_settings(preset=None if ckpt else "small", checkpoint=str(ckpt) if ckpt else None)
     stack = Stack(settings)
     stop = threading.Event()
     out = Path("out")

@@ -11,6 +11,7 @@ import ctypes
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -22,6 +23,18 @@ from typing import Optional
 from geact_proto import ACTION_KEY_TEMPLATE, OBSERVATION_KEY_TEMPLATE, WORKER_STAGES
 
 from services.zconfig import DEFAULT_ENDPOINT
+
+
+def free_port() -> int:
+    """A TCP port free on loopback now (the OS picks it), for a stack that must not collide."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def loopback_settings(**kw) -> "ServeSettings":
+    """ServeSettings on free loopback ports: HTTP and the gateway's Zenoh listener (demo, recipe eval)."""
+    return ServeSettings(http_port=free_port(), zenoh_listen=f"tcp/127.0.0.1:{free_port()}", **kw)
 
 
 def parse_replicas(text: str) -> dict[str, int]:

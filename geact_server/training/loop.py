@@ -155,7 +155,7 @@ class Trainer:
         if cfg.latent_cache and cfg.stage != "coae":
             cache = LatentCache(cfg.latent_cache, self.policy.coae, self.sources)
             if self.rank == 0:
-                with _Bar("latent cache", "episodes", cfg.progress) as bar:
+                with CountBar("latent cache", "episodes", cfg.progress) as bar:
                     cache.build(progress=bar.update)
             if dist.is_initialized():
                 dist.barrier()
@@ -401,7 +401,7 @@ class _StopRequest:
         self._old = {}
 
 
-class _Bar:
+class CountBar:
     """A rich bar with an ETA for a (done, total) callback; one log line every ~10% when disabled
     (progress off, or not a terminal) so a log file still shows that work is happening."""
 
@@ -411,7 +411,7 @@ class _Bar:
         self.p = self.task = None
         self._next = 0.0
 
-    def __enter__(self) -> "_Bar":
+    def __enter__(self) -> "CountBar":
         if self.live:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import base64
 import io
+import os
+import signal
 import socket
+import subprocess
 import time
 from typing import Callable
 
@@ -18,6 +21,15 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def kill_group(p: subprocess.Popen) -> None:
+    """SIGKILL a child started with start_new_session=True and everything it started."""
+    try:
+        os.killpg(p.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    p.wait(10)
 
 
 def endpoint(port: int) -> str:

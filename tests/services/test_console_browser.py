@@ -22,7 +22,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.services.helpers import endpoint, free_port, wait_for
+from tests.services.helpers import endpoint, free_port, kill_group, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 TOKEN = "browser-test-token"
@@ -50,14 +50,6 @@ def artifacts() -> Path:
     return out
 
 
-def _kill_group(p: subprocess.Popen) -> None:
-    try:
-        os.killpg(p.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
-    p.wait(10)
-
-
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     http_port, ep = free_port(), endpoint(free_port())
@@ -74,7 +66,7 @@ def stack(tmp_path_factory):
         wait_for(lambda: httpx.get(f"{url}/readyz", timeout=1).status_code == 200, 1200, "the stack to be ready", 0.5)
         yield {"url": url, "launcher": launcher, "log": log, "env": env}
     finally:
-        _kill_group(launcher)
+        kill_group(launcher)
 
 
 @pytest.fixture(scope="module")
@@ -194,7 +186,7 @@ def test_console_follows_a_running_simulation(stack, browser):
         assert p50 not in ("", "–")
         _screenshot(browser, artifacts() / "console.png", 1280)
     finally:
-        _kill_group(sim)
+        kill_group(sim)
     if os.environ.get("GEACT_UPDATE_DOCS") == "1":
         shutil.copyfile(artifacts() / "console.png", ROOT / "docs" / "console.png")
     # SEVERE entries are script errors and failed loads; the one 401 is the first, refused page.

@@ -19,7 +19,7 @@ import zenoh
 from geact_proto import ActionChunk, Observation, action_key, observation_key, packb
 
 from services.zconfig import ZenohSettings, open_session
-from tests.services.helpers import endpoint, frame, free_port, json_body, msgpack_doc, wait_for
+from tests.services.helpers import endpoint, frame, free_port, kill_group, json_body, msgpack_doc, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 STAGE_TIMEOUT = 3.0
@@ -41,14 +41,6 @@ def _spawn(args: list[str]) -> subprocess.Popen:
     # Own session: the finally-block can kill the whole group whatever the test did.
     return subprocess.Popen([sys.executable, "-m", "services.cli", *args], cwd=ROOT, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-
-
-def _kill_group(p: subprocess.Popen) -> None:
-    try:
-        os.killpg(p.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
-    p.wait(10)
 
 
 # Not marked `slow` on purpose: the issue wants this real multi-process run in every test run
@@ -124,7 +116,7 @@ def test_serve_end_to_end(tmp_path):
         assert idm.wait(15) == 0  # a worker alone also exits cleanly on SIGTERM
     finally:
         for p in procs:
-            _kill_group(p)
+            kill_group(p)
         for pid in child_pids:
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
