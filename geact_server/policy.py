@@ -148,7 +148,7 @@ class Policy(nn.Module):
         with self._autocast():
             ctx = self.idm.visual_context(current.to(self.device), future.to(self.device))
             a = sample_actions(self.idm, s, ids, ctx, steps=self.cfg.idm_steps, generator=generator)
-        a = torch.stack([n.denormalize_actions(x) for n, x in zip(norms, a.float().cpu())])
+        a = torch.stack([n.denormalize_actions(x, st) for n, x, st in zip(norms, a.float().cpu(), state.float().cpu())])
         d = self.cfg.idm.dense
         return a[:, :d], a[:, d:]
 

@@ -21,6 +21,9 @@ from geact_server.schedule import ScheduleConfig
 from geact_server.validation import require
 
 
+ACTION_FRAMES = ("absolute", "delta-joints")
+
+
 @dataclass(frozen=True)
 class PolicyConfig:
     name: str
@@ -32,6 +35,9 @@ class PolicyConfig:
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     idm_steps: int = 5  # Euler steps at deployment (App. B.6)
     embodiments: tuple[str, ...] = tuple(EMBODIMENTS)  # index = the IDM's embodiment id
+    # "absolute" joint targets, or "delta-joints": arm joints as offsets from the chunk's start
+    # state, grippers absolute (geact_server/normalization.py says why and what it measured)
+    action_frame: str = "absolute"
 
     def __post_init__(self) -> None:
         o, s, i, c, v = "PolicyConfig", self.svp, self.idm, self.coae, self.vlm
@@ -50,6 +56,7 @@ class PolicyConfig:
         require(len(self.embodiments) <= i.num_embodiments, o, "embodiments",
                 f"at most idm.num_embodiments={i.num_embodiments}", self.embodiments)
         require(self.idm_steps >= 1, o, "idm_steps", ">= 1", self.idm_steps)
+        require(self.action_frame in ACTION_FRAMES, o, "action_frame", f"one of {ACTION_FRAMES}", self.action_frame)
 
     def embodiment_id(self, name: str) -> int:
         return self.embodiments.index(name)
@@ -57,14 +64,16 @@ class PolicyConfig:
     def to_dict(self) -> dict:
         return {"name": self.name, "coae": self.coae.to_dict(), "vlm": self.vlm.to_dict(), "svp": self.svp.to_dict(),
                 "idm": self.idm.to_dict(), "meanflow": self.meanflow.to_dict(), "schedule": self.schedule.to_dict(),
-                "idm_steps": self.idm_steps, "embodiments": list(self.embodiments)}
+                "idm_steps": self.idm_steps, "embodiments": list(self.embodiments),
+                "action_frame": self.action_frame}
 
     @classmethod
     def from_dict(cls, d: dict) -> "PolicyConfig":
         return cls(name=d["name"], coae=CoAEConfig.from_dict(d["coae"]), vlm=VLMConfig.from_dict(d["vlm"]),
                    svp=SVPConfig.from_dict(d["svp"]), idm=IDMConfig.from_dict(d["idm"]),
                    meanflow=MeanFlowConfig(**d["meanflow"]), schedule=ScheduleConfig(**d["schedule"]),
-                   idm_steps=int(d["idm_steps"]), embodiments=tuple(d["embodiments"]))
+                   idm_steps=int(d["idm_steps"]), embodiments=tuple(d["embodiments"]),
+                   action_frame=d.get("action_frame", "absolute"))  # absent in checkpoints before it existed
 
 
 def _build(name: str, vlm: VLMConfig, coae: CoAEConfig, svp: dict, idm: dict) -> PolicyConfig:
@@ -85,10 +94,12 @@ PRESETS.register("small", _build(
     idm=dict(width=128, heads=4, blocks=4, freq_dim=64)))
 # `geact recipe sim`: small's planner and IDM widths on the cheap space-to-depth CoAE (models/coae.py),
 # 64 latent channels; sized so the whole recipe trains on a 2-core CPU (docs/training.md).
-PRESETS.register("sim", _build(
+# Its chunks are delta-joints (arm offsets from the start state): the absolute-target IDM missed the
+# first action of a chunk by 0.065 rad on held-out demonstrations (recipes/proxies.py).
+PRESETS.register("sim", dataclasses.replace(_build(
     "sim", VLM_PRESETS.get("small"), COAE_PRESETS.get("sim"),
     svp=dict(width=128, heads=4, shared_blocks=3, head_blocks=1, gate_hidden=64, freq_dim=64, null_text_tokens=4),
-    idm=dict(width=128, heads=4, blocks=4, freq_dim=64)))
+    idm=dict(width=128, heads=4, blocks=4, freq_dim=64)), action_frame="delta-joints"))
 # The planner ablation: sim with an IDM that never sees the predicted future (current latents only).
 PRESETS.register("sim-action-only", dataclasses.replace(
     PRESETS.get("sim"), name="sim-action-only", idm=dataclasses.replace(PRESETS.get("sim").idm, sees_future=False)))

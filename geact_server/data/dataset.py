@@ -114,13 +114,14 @@ class TrainingData(torch.utils.data.Dataset):
         d = self.schedule.horizon + self.schedule.n_sparse
         actions, state = torch.zeros(d, norm.action_mean.numel()), torch.zeros(norm.state_mean.numel())
         has_actions = ds.has_action and self.stage != "coae"
+        if ds.has_state:
+            state[: spec.dof] = torch.from_numpy(ds.state(p["episode"])[p["f0"]])
         if has_actions:
             a = ds.action(p["episode"])
             rows = p["dense_actions"] + p["sparse_actions"]
             actions[:, : spec.dof] = torch.from_numpy(a[rows])
-            actions = norm.normalize_actions(actions) * sample["dim_mask"]
+            actions = norm.normalize_actions(actions, state) * sample["dim_mask"]  # state: delta origin
         if ds.has_state:
-            state[: spec.dof] = torch.from_numpy(ds.state(p["episode"])[p["f0"]])
             state = norm.normalize_state(state) * sample["dim_mask"]
         sample.update(actions=actions.float(), state=state.float(), has_actions=torch.tensor(bool(has_actions)))
         return sample

@@ -11,7 +11,7 @@ import torch
 
 from geact_proto import MAX_ACTION_DIM, get_embodiment
 
-from geact_server.normalization import NormStats
+from geact_server.normalization import NormStats, arm_joint_mask
 
 # Floors for the per-dof standard deviation. A joint that barely moves in the data would otherwise
 # turn sensor noise into huge normalized inputs (state) or let a unit of model error move it by a
@@ -34,19 +34,37 @@ def _mean_std(chunks: list[np.ndarray], dof: int, floor: float, constant_std: fl
     return mean, std
 
 
-def compute_norm_stats(sources: Sequence) -> dict[str, NormStats]:
-    """embodiment -> NormStats over every frame of every source of that embodiment."""
+def _chunk_offsets(action: np.ndarray, state: np.ndarray, mask: np.ndarray, horizon: int) -> np.ndarray:
+    """Every (start f, row k < horizon) pair's action a[f + k] - mask * s[f]: what a delta chunk holds."""
+    n = min(len(action), len(state))
+    out = [action[k:n] - mask * state[: n - k] for k in range(min(horizon, n))]
+    return np.concatenate(out) if out else np.zeros((0, action.shape[1]))
+
+
+def compute_norm_stats(sources: Sequence, action_frame: str = "absolute", horizon: int = 52) -> dict[str, NormStats]:
+    """embodiment -> NormStats over every frame of every source of that embodiment. With
+    action_frame "delta-joints" the action stats are over the offsets a chunk of `horizon` rows
+    holds (arm joints minus the start state, grippers absolute)."""
     states, actions = defaultdict(list), defaultdict(list)
+    delta = action_frame == "delta-joints"
     for src in sources:
+        mask = arm_joint_mask(src.embodiment).numpy()[: get_embodiment(src.embodiment).dof]
         for e in range(len(src.ds)):
             if src.ds.has_state:
                 states[src.embodiment].append(src.ds.state(e))
             if src.ds.has_action:
-                actions[src.embodiment].append(src.ds.action(e))
+                a = src.ds.action(e)
+                if delta:
+                    if not src.ds.has_state:
+                        raise ValueError(f"{src.root}: action_frame 'delta-joints' needs the recorded state "
+                                         f"(observation.state), and this dataset has none")
+                    a = _chunk_offsets(a, src.ds.state(e), mask, horizon)
+                actions[src.embodiment].append(a)
     out = {}
     for emb in {s.embodiment for s in sources}:
         dof = get_embodiment(emb).dof
         sm, ss = _mean_std(states[emb], dof, STATE_STD_FLOOR, STATE_STD_FLOOR)
         am, as_ = _mean_std(actions[emb], dof, ACTION_STD_FLOOR, CONSTANT_ACTION_STD)
-        out[emb] = NormStats(sm, ss, am, as_)
+        dm = arm_joint_mask(emb) if delta else torch.zeros(MAX_ACTION_DIM)
+        out[emb] = NormStats(sm, ss, am, as_, delta_mask=dm)
     return out

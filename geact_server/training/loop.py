@@ -177,12 +177,14 @@ class Trainer:
     def _install_norm_stats(self) -> None:
         """Stats computed from the data, unless the init checkpoint already carries non-identity
         stats for that embodiment (the downstream stages must use the stats the IDM was trained on)."""
-        computed = compute_norm_stats(self.sources)
+        pc = self.policy.cfg
+        computed = compute_norm_stats(self.sources, pc.action_frame, pc.schedule.horizon)
         ident = NormStats.identity()
         for emb, st in computed.items():
             old = self.policy.norm.get(emb)
-            keep = old is not None and not all(torch.equal(getattr(old, k), getattr(ident, k)) for k in
-                                               ("state_mean", "state_std", "action_mean", "action_std"))
+            # stats of another action frame (absolute vs delta) describe other targets: recompute
+            keep = (old is not None and not old.same_as(ident)
+                    and torch.equal(old.delta_mask, st.delta_mask))
             if not keep:
                 self.policy.norm[emb] = st
 

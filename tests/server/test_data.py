@@ -107,6 +107,43 @@ def test_sample_frames_actions_and_stats(ds):
     assert torch.allclose(s["state"][:14], (torch.from_numpy(d.state(1)[5]) - st.state_mean[:14]) / st.state_std[:14])
 
 
+def test_delta_actions_are_offsets_from_the_start_state_on_arm_joints_only(ds, tmp_path):
+    """action_frame delta-joints: the sample holds a - s(f0) on arm joints, grippers absolute; the
+    stats describe those offsets, de-normalizing with the start state gives the recorded actions
+    back, and a checkpoint round trip keeps the mask (an old one without it reads as absolute)."""
+    from geact_server.normalization import NormStats, arm_joint_mask
+
+    cfg = get_preset("debug")
+    src = open_sources([ds])
+    norm = compute_norm_stats(src, "delta-joints", cfg.schedule.horizon)
+    st = norm["aloha"]
+    grip = [i for i, n in enumerate(SPEC.joint_names) if "gripper" in n]
+    assert st.is_delta and all(st.delta_mask[i] == 0 for i in grip) and st.delta_mask[:14].sum() == 14 - len(grip)
+    assert torch.equal(st.delta_mask, arm_joint_mask("aloha")) and (st.delta_mask[14:] == 0).all()
+    data = TrainingData(src, "cotrain", cfg.schedule, norm, cfg.embodiments, seed=3,
+                        cfg=SampleConfig(jitter=0, p_extend=0.0))
+    d = src[0].ds
+    row = int(np.nonzero((data.index[:, 2] == 5) & (data.index[:, 1] == 1))[0][0])
+    s, p = data[(row, 7)], data.plan(row, 7)
+    rows = p["dense_actions"] + p["sparse_actions"]
+    raw_state = torch.zeros(32)
+    raw_state[:14] = torch.from_numpy(d.state(1)[5])
+    back = st.denormalize_actions(s["actions"], raw_state)
+    assert torch.allclose(back[:, :14], torch.from_numpy(d.action(1)[rows]), atol=1e-4)
+    # an offset of zero on the arm joints is "hold the start state"
+    hold = st.denormalize_actions((-st.action_mean / st.action_std)[None], raw_state)[0]  # one row
+    arm = [i for i in range(14) if i not in grip]
+    assert torch.allclose(hold[arm], raw_state[arm], atol=1e-5)
+    with pytest.raises(ValueError, match="start state"):
+        st.denormalize_actions(s["actions"])
+    absolute = compute_norm_stats(src)["aloha"]
+    assert not absolute.is_delta and not torch.equal(absolute.action_std, st.action_std)
+    t = st.to_tensors("aloha")
+    assert NormStats.from_tensors(t, "aloha").same_as(st)
+    old = {k: v for k, v in absolute.to_tensors("aloha").items() if not k.endswith("delta_mask")}
+    assert not NormStats.from_tensors(old, "aloha").is_delta
+
+
 def test_stage_filtering(tmp_path):
     cfg = get_preset("debug")
     no_lang = open_sources([make_dataset(tmp_path / "nolang", episodes=1, lang=False)])

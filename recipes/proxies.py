@@ -1,0 +1,97 @@
+"""Cheap offline proxies of closed-loop success, on held-out demonstrations (issue 8: iterate with
+proxies before long runs). For samples of episodes the model never trained on:
+
+- planner latent error: MSE of the SVP's one-step futures (eq. 17) against the recorded future
+  latents, beside the "copy the current frame" baseline (a planner that has learned motion beats it);
+- open-loop action error: mean |a - a_recorded| (radians / gripper units) over the executed part of
+  the chunk, with the IDM fed the recorded futures, the planner's futures and zeros, beside the
+  "hold the current state" baseline. The gripper channels are reported apart: a policy that reaches
+  but never closes shows up there first.
+
+    python -m recipes.proxies --checkpoint runs/sim/checkpoint --data runs/heldout/pick-red-cube-left ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from geact_proto import get_embodiment
+
+from geact_server.checkpoint import load_policy
+from geact_server.data import TrainingData, collate, open_sources
+from geact_server.objectives.action_flow import sample_actions
+from geact_server.training.stages import encode_clip
+
+
+def _gripper_dims(embodiment: str) -> list[int]:
+    spec = get_embodiment(embodiment)
+    return [i for i, n in enumerate(spec.joint_names) if "gripper" in n]
+
+
+@torch.no_grad()
+def proxies(checkpoint: str, data: list[str], every: int = 15, batch: int = 4, seed: int = 0) -> dict:
+    policy = load_policy(checkpoint)
+    policy.eval()
+    sources = open_sources(data)
+    emb = sources[0].embodiment
+    spec, norm = get_embodiment(emb), policy.norm[emb]
+    ds = TrainingData(sources, "cotrain", policy.cfg.schedule, policy.norm, policy.cfg.embodiments, seed=seed)
+    rows = [r for r in range(len(ds)) if int(ds.index[r, 2]) % every == 0]
+    n_exec, dof = policy.cfg.schedule.execute_n, spec.dof
+    grip = _gripper_dims(emb)
+    arm = [i for i in range(dof) if i not in grip]
+    gen = torch.Generator().manual_seed(seed)
+    err = {k: [] for k in ("recorded", "planned", "zeros", "hold")}
+    lat = {"planned": [], "copy": []}
+    for i in range(0, len(rows), batch):
+        b = collate([ds[(r, r)] for r in rows[i:i + batch]])
+        z = encode_clip(policy.coae, b["frames"])  # [B, V, 7, N, C]
+        cur, fut = z[:, :, :1], z[:, :, 1:]
+        g = policy.ground(b["frames"][:, 0, 0], b["instruction"])
+        planned = policy.plan(cur, g, generator=gen)
+        lat["planned"].append(((planned - fut) ** 2).mean(dim=(1, 2, 3, 4)))
+        lat["copy"].append(((cur.expand_as(fut) - fut) ** 2).mean(dim=(1, 2, 3, 4)))
+        raw_state = b["state"] * norm.state_std + norm.state_mean  # [B, 32]
+        truth = torch.stack([norm.denormalize_actions(a, s) for a, s in zip(b["actions"], raw_state)])[:, :n_exec, :dof]
+        state = raw_state[:, :dof]
+        err["hold"].append((state[:, None] - truth).abs())
+        for name, f in (("recorded", fut), ("planned", planned), ("zeros", torch.zeros_like(fut))):
+            ctx = policy.idm.visual_context(cur, f)
+            a = sample_actions(policy.idm, b["state"], b["embodiment"], ctx, steps=policy.cfg.idm_steps,
+                               generator=gen)
+            a = torch.stack([norm.denormalize_actions(x, s) for x, s in zip(a, raw_state)])[:, :n_exec, :dof]
+            err[name].append((a - truth).abs())
+    out = {"samples": len(rows), "episodes": sum(len(s.ds) for s in sources), "checkpoint": str(checkpoint)}
+    out["latent_mse"] = {k: float(torch.cat(v).mean()) for k, v in lat.items()}
+    for k, v in err.items():
+        e = torch.cat(v)  # [S, n_exec, dof]
+        out[f"action_mae_{k}"] = {"arm": float(e[..., arm].mean()), "gripper": float(e[..., grip].mean()),
+                                  # arm error at chunk steps 0, 1/3, 2/3, last executed: where it grows
+                                  "arm_by_step": [round(float(e[:, j][..., arm].mean()), 4)
+                                                  for j in (0, n_exec // 3, 2 * n_exec // 3, n_exec - 1)]}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--data", nargs="+", required=True, help="held-out LeRobot dataset directories")
+    ap.add_argument("--every", type=int, default=15, help="one sample every N frames of each episode")
+    ap.add_argument("--out", help="write the figures here as JSON too")
+    a = ap.parse_args()
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    res = proxies(a.checkpoint, a.data, every=a.every)
+    text = json.dumps(res, indent=2)
+    print(text)
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
