@@ -27,10 +27,11 @@ def merge(svp_run: Path, idm_run: Path, out: Path) -> Path:
         if not torch.equal(x, b.coae.state_dict()[name]):
             raise ValueError(f"merge: the svp and idm runs used different CoAE weights ({name}); "
                              "start both from the same coae checkpoint")
-    for emb, st in a.norm.items():
-        if not torch.allclose(st.action_std, b.norm[emb].action_std):
-            raise ValueError(f"merge: the svp and idm runs have different action statistics for {emb!r}")
-    a.cfg = dataclasses.replace(a.cfg, idm=b.cfg.idm)  # e.g. the action-only ablation's IDM
+    for emb, st in a.norm.items():  # state stats: the action stats follow the IDM's action frame
+        if not torch.allclose(st.state_std, b.norm[emb].state_std):
+            raise ValueError(f"merge: the svp and idm runs have different state statistics for {emb!r}")
+    # the IDM's side of the config: e.g. the action-only ablation's IDM, or delta-joint chunks
+    a.cfg = dataclasses.replace(a.cfg, idm=b.cfg.idm, action_frame=b.cfg.action_frame)
     a.idm = b.idm
     a.norm = b.norm
     if out.exists():

@@ -2,7 +2,10 @@
 proxies before long runs). For samples of episodes the model never trained on:
 
 - planner latent error: MSE of the SVP's one-step futures (eq. 17) against the recorded future
-  latents, beside the "copy the current frame" baseline (a planner that has learned motion beats it);
+  latents, beside the "copy the current frame" baseline (a planner that has learned motion beats it)
+  and beside the same frames planned under another task's instruction (a planner that reads the
+  instruction does worse then: the IDM never sees the instruction, section 3.4.1, so which cube
+  and which arm reach it only through these futures);
 - open-loop action error: mean |a - a_recorded| (radians / gripper units) over the executed part of
   the chunk, with the IDM fed the recorded futures, the planner's futures and zeros, beside the
   "hold the current state" baseline. The gripper channels are reported apart: a policy that reaches
@@ -34,7 +37,9 @@ def _gripper_dims(embodiment: str) -> list[int]:
 
 
 @torch.no_grad()
-def proxies(checkpoint: str, data: list[str], every: int = 15, batch: int = 4, seed: int = 0) -> dict:
+def proxies(checkpoint: str, data: list[str], every: int = 15, batch: int = 4, seed: int = 0,
+            noise_scale: float = 1.0) -> dict:
+    """`noise_scale` multiplies the IDM's starting noise (1: the served sampler; 0: its noise-free path)."""
     policy = load_policy(checkpoint)
     policy.eval()
     sources = open_sources(data)
@@ -47,7 +52,8 @@ def proxies(checkpoint: str, data: list[str], every: int = 15, batch: int = 4, s
     arm = [i for i in range(dof) if i not in grip]
     gen = torch.Generator().manual_seed(seed)
     err = {k: [] for k in ("recorded", "planned", "zeros", "hold")}
-    lat = {"planned": [], "copy": []}
+    lat = {"planned": [], "planned_wrong_instruction": [], "copy": []}
+    instructions = sorted({ds.plan(r, r)["instruction"] for r in rows})
     for i in range(0, len(rows), batch):
         b = collate([ds[(r, r)] for r in rows[i:i + batch]])
         z = encode_clip(policy.coae, b["frames"])  # [B, V, 7, N, C]
@@ -55,6 +61,13 @@ def proxies(checkpoint: str, data: list[str], every: int = 15, batch: int = 4, s
         g = policy.ground(b["frames"][:, 0, 0], b["instruction"])
         planned = policy.plan(cur, g, generator=gen)
         lat["planned"].append(((planned - fut) ** 2).mean(dim=(1, 2, 3, 4)))
+        # grounding: the same frames planned under another task's instruction; a planner that
+        # reads the instruction predicts the recorded future worse then
+        others = [next(x for x in instructions[(instructions.index(t) + 1):] + instructions if x != t)
+                  for t in b["instruction"]]
+        if others != list(b["instruction"]):
+            wrong = policy.plan(cur, policy.ground(b["frames"][:, 0, 0], others), generator=gen)
+            lat["planned_wrong_instruction"].append(((wrong - fut) ** 2).mean(dim=(1, 2, 3, 4)))
         lat["copy"].append(((cur.expand_as(fut) - fut) ** 2).mean(dim=(1, 2, 3, 4)))
         raw_state = b["state"] * norm.state_std + norm.state_mean  # [B, 32]
         truth = torch.stack([norm.denormalize_actions(a, s) for a, s in zip(b["actions"], raw_state)])[:, :n_exec, :dof]
@@ -62,12 +75,14 @@ def proxies(checkpoint: str, data: list[str], every: int = 15, batch: int = 4, s
         err["hold"].append((state[:, None] - truth).abs())
         for name, f in (("recorded", fut), ("planned", planned), ("zeros", torch.zeros_like(fut))):
             ctx = policy.idm.visual_context(cur, f)
+            eps = torch.randn(len(ctx), policy.cfg.idm.action_tokens, policy.cfg.idm.action_dim, generator=gen)
             a = sample_actions(policy.idm, b["state"], b["embodiment"], ctx, steps=policy.cfg.idm_steps,
-                               generator=gen)
+                               noise=eps * noise_scale)
             a = torch.stack([norm.denormalize_actions(x, s) for x, s in zip(a, raw_state)])[:, :n_exec, :dof]
             err[name].append((a - truth).abs())
-    out = {"samples": len(rows), "episodes": sum(len(s.ds) for s in sources), "checkpoint": str(checkpoint)}
-    out["latent_mse"] = {k: float(torch.cat(v).mean()) for k, v in lat.items()}
+    out = {"samples": len(rows), "episodes": sum(len(s.ds) for s in sources), "checkpoint": str(checkpoint),
+           "noise_scale": noise_scale}
+    out["latent_mse"] = {k: float(torch.cat(v).mean()) for k, v in lat.items() if v}
     for k, v in err.items():
         e = torch.cat(v)  # [S, n_exec, dof]
         out[f"action_mae_{k}"] = {"arm": float(e[..., arm].mean()), "gripper": float(e[..., grip].mean()),
@@ -82,10 +97,11 @@ def main() -> None:
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--data", nargs="+", required=True, help="held-out LeRobot dataset directories")
     ap.add_argument("--every", type=int, default=15, help="one sample every N frames of each episode")
+    ap.add_argument("--noise-scale", type=float, default=1.0, help="IDM starting-noise scale (1: as served)")
     ap.add_argument("--out", help="write the figures here as JSON too")
     a = ap.parse_args()
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    res = proxies(a.checkpoint, a.data, every=a.every)
+    res = proxies(a.checkpoint, a.data, every=a.every, noise_scale=a.noise_scale)
     text = json.dumps(res, indent=2)
     print(text)
     if a.out:
