@@ -1,4 +1,5 @@
 # Two commands for a fresh machine: `make demo` and `make test`. Each sets up .venv itself.
+# `make test` runs `make lint` (ruff, import-linter: configured in pyproject.toml) before pytest.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -7,13 +8,19 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test setup sysdeps bench models checkpoint clean lerobot-check lerobot-setup lerobot-fixture
+.PHONY: demo test lint setup sysdeps bench models checkpoint clean lerobot-check lerobot-setup lerobot-fixture
 
 demo: setup
 	$(BIN)/python -m scripts.demo
 
-test: setup
+test: lint
 	$(BIN)/python -m pytest -q
+
+# Imports sorted and lines <= 120 (ruff), and which package may import which (import-linter's
+# contracts; docs/architecture.md draws them).
+lint: setup
+	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 
 setup: sysdeps $(STAMP)
 
@@ -86,4 +93,4 @@ lerobot-fixture: lerobot-setup
 	  tests/fixtures/lerobot_aloha.expected.npz --frame-stride 60
 
 clean:
-	rm -rf $(VENV) $(LEROBOT_VENV) .pytest_cache
+	rm -rf $(VENV) $(LEROBOT_VENV) .pytest_cache .import_linter_cache .ruff_cache

@@ -1,6 +1,6 @@
 # GE-Act serving stack on one Docker host (or a swarm): a Zenoh router, the gateway and the
 # three workers. Docker has no multicast, so every Zenoh peer connects to the router's explicit
-# endpoint (tcp/router:7447); scouting is off in services/zconfig.py.
+# endpoint (tcp/router:7447); scouting is off in proto/geact_proto/zconfig.py.
 #
 #   docker compose up --build                 # CPU-only boxes: drop the `deploy` blocks
 #   docker compose --profile sim up           # also start the MuJoCo sim client

@@ -9,12 +9,12 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from geact_server.checkpoint import load_policy, shipped_checkpoint
+    from geact_server.checkpoint import resolve_checkpoint, shipped_checkpoint
     from geact_server.policy import Policy
     from geact_server.presets import PolicyConfig, get_preset
 
 _LAZY = {"Policy": "geact_server.policy", "PolicyConfig": "geact_server.presets", "get_preset": "geact_server.presets",
-         "load_policy": "geact_server.checkpoint", "shipped_checkpoint": "geact_server.checkpoint"}
+         "resolve_checkpoint": "geact_server.checkpoint", "shipped_checkpoint": "geact_server.checkpoint"}
 __all__ = sorted(_LAZY)
 
 

@@ -11,14 +11,26 @@ the normalization stats and a manifest with versions and file hashes.
 The frozen VLM is not copied: it loads from its own local directory (config `vlm.path`), or is
 rebuilt deterministically from its seed (debug) or from the offline MiniLM package (small).
 safetensors holds only tensors, so loading a checkpoint never executes code (unlike torch.load).
+
+This module reads and writes those files and knows nothing of `Policy`: `Policy.save` writes
+through `write_checkpoint`, `Policy.from_checkpoint` assembles itself from `read_checkpoint`.
+
+Wherever a checkpoint is taken (`Policy.from_checkpoint`, `geact train --init`, `geact serve
+--checkpoint`, `geact worker --checkpoint`, the recipes' `--checkpoint`), a training run's
+`--out` folder names its latest checkpoint too: `resolve_checkpoint` follows `<run>/latest.json`
+and says on stderr which checkpoint it chose.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import sys
 import time
+from dataclasses import dataclass
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
+from typing import Mapping, Optional
 
 import torch
 from safetensors.torch import load_file, save_file
@@ -29,7 +41,8 @@ from geact_server.normalization import NormStats
 from geact_server.presets import PolicyConfig
 
 FORMAT = "geact-checkpoint/1"
-COMPONENTS = ("coae", "svp", "idm")
+STORED = ("coae", "svp", "idm")  # the trained components, one safetensors file each (the VLM is not stored)
+LATEST = "latest.json"  # in a training run's --out folder: {"step": N, "path": "checkpoints/step-..."}
 
 
 class CheckpointError(RuntimeError):
@@ -53,31 +66,32 @@ def _state(module: torch.nn.Module, dtype: torch.dtype | None = None) -> dict[st
             .cpu().contiguous().clone() for k, v in module.state_dict().items()}
 
 
-def save_policy(policy, directory: str | Path, dtype: torch.dtype | None = None) -> Path:
-    """Write the checkpoint directory; `dtype` (e.g. torch.float16) stores the weights smaller,
-    and loading casts them back to float32."""
+def _ver(pkg: str) -> str:
+    try:
+        return version(pkg)
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def write_checkpoint(directory: str | Path, cfg: PolicyConfig, model_name: str,
+                     modules: Mapping[str, Optional[torch.nn.Module]], norm: Mapping[str, NormStats],
+                     dtype: torch.dtype | None = None) -> Path:
+    """Write the checkpoint directory from a config, the trained `modules` (one per name in
+    STORED) and the per-embodiment `norm` stats; `dtype` (e.g. torch.float16) stores the
+    weights smaller, and reading casts them back to float32."""
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(policy.cfg.to_dict(), indent=2))
-    for name in COMPONENTS:
-        if getattr(policy, name) is None:
+    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    for name in STORED:
+        if modules.get(name) is None:
             raise CheckpointError(f"cannot save a partial policy: component {name!r} was not built")
-        save_file(_state(getattr(policy, name), dtype), str(out / f"{name}.safetensors"), metadata={"format": FORMAT})
-    norm = {}
-    for emb, stats in policy.norm.items():
-        norm.update(stats.to_tensors(emb))
-    save_file(norm, str(out / "norm.safetensors"), metadata={"format": FORMAT})
-    import geact_server  # noqa: F401  (version lookup below)
-    from importlib.metadata import PackageNotFoundError, version
-
-    def _ver(pkg: str) -> str:
-        try:
-            return version(pkg)
-        except PackageNotFoundError:
-            return "unknown"
-
-    files = ["config.json", *(f"{n}.safetensors" for n in COMPONENTS), "norm.safetensors"]
-    manifest = {"format": FORMAT, "model": policy.model_name, "preset": policy.cfg.name,
+        save_file(_state(modules[name], dtype), str(out / f"{name}.safetensors"), metadata={"format": FORMAT})
+    tensors = {}
+    for emb, stats in norm.items():
+        tensors.update(stats.to_tensors(emb))
+    save_file(tensors, str(out / "norm.safetensors"), metadata={"format": FORMAT})
+    files = ["config.json", *(f"{n}.safetensors" for n in STORED), "norm.safetensors"]
+    manifest = {"format": FORMAT, "model": model_name, "preset": cfg.name,
                 "protocol": PROTOCOL_VERSION, "created_unix": int(time.time()),
                 "versions": {"geact": _ver("geact"), "torch": torch.__version__, "diffusers": _ver("diffusers"),
                              "transformers": _ver("transformers")},
@@ -100,20 +114,65 @@ def shipped_checkpoint(root: Path = SHIPPED_DIR) -> Path | None:
     return found[0].parent if found else None
 
 
+def latest_checkpoint(run: str | Path) -> Path | None:
+    """The checkpoint a training run's `<run>/latest.json` points to, or None (not a run folder)."""
+    p = Path(run)
+    if not (p / LATEST).is_file():
+        return None
+    return p / json.loads((p / LATEST).read_text())["path"]
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint directory as it is, or a training run's --out folder as its latest checkpoint
+    (saying so on stderr, so a log shows which step was taken)."""
+    p = Path(path)
+    if (p / "manifest.json").is_file():
+        return p
+    latest = latest_checkpoint(p)
+    if latest is None:
+        return p
+    step = json.loads((p / LATEST).read_text()).get("step")
+    print(f"note: {p} is a training run: using its latest checkpoint {latest}"
+          + (f" (step {step})" if step is not None else ""), file=sys.stderr, flush=True)
+    return latest
+
+
 def read_manifest(directory: str | Path) -> dict:
     path = Path(directory) / "manifest.json"
     if not path.is_file():
-        raise CheckpointError(f"{directory}: not a geact checkpoint (no manifest.json)")
+        raise CheckpointError(f"{directory}: not a geact checkpoint (no manifest.json), nor a training run "
+                              f"(no {LATEST})")
     manifest = json.loads(path.read_text())
     if manifest.get("format") != FORMAT:
         raise CheckpointError(f"{path}: format expected {FORMAT!r}, got {manifest.get('format')!r}")
     return manifest
 
 
-def load_policy(directory: str | Path, verify: bool = True, components=("coae", "vlm", "svp", "idm")):
-    from geact_server.policy import Policy, _component
+@dataclass(frozen=True)
+class Checkpoint:
+    """A checkpoint directory whose manifest and hashes were checked: its config and norm stats
+    are read, each component's tensors are read on demand (`tensors`)."""
 
-    root = Path(directory)
+    path: Path
+    manifest: dict
+    cfg: PolicyConfig
+    norm: dict[str, NormStats]
+
+    def tensors(self, name: str) -> dict[str, torch.Tensor]:
+        """One component's state dict on CPU, floating tensors as float32 (see write_checkpoint's dtype)."""
+        if name not in STORED:
+            raise CheckpointError(f"{self.path}: component expected one of {STORED}, got {name!r}")
+        state = load_file(str(self.file(name)))
+        return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+
+    def file(self, name: str) -> Path:
+        return self.path / f"{name}.safetensors"
+
+
+def read_checkpoint(directory: str | Path, verify: bool = True) -> Checkpoint:
+    """Open a checkpoint directory, or a training run's folder (its latest checkpoint, said on
+    stderr); `verify` checks every file against the manifest's sha256."""
+    root = resolve_checkpoint(directory)
     manifest = read_manifest(root)
     for fname, digest in manifest["sha256"].items():
         f = root / fname
@@ -124,27 +183,4 @@ def load_policy(directory: str | Path, verify: bool = True, components=("coae", 
     cfg = PolicyConfig.from_dict(json.loads((root / "config.json").read_text()))
     norm_t = load_file(str(root / "norm.safetensors"))
     norm = {emb: NormStats.from_tensors(norm_t, emb) for emb in cfg.embodiments}
-    # The trained components are built on the meta device (no memory, no random init: the weights
-    # come from the files), then take the loaded tensors as their own (assign=True).
-    policy = Policy(cfg, norm=norm, components=[c for c in components if c not in COMPONENTS])
-    for name in COMPONENTS:
-        if name not in components:
-            continue
-        with torch.device("meta"):
-            module = _component(name, cfg)
-        path = root / f"{name}.safetensors"
-        state = {k: v.float() if v.is_floating_point() else v for k, v in load_file(str(path)).items()}
-        missing, unexpected = module.load_state_dict(state, strict=False, assign=True)
-        if missing or unexpected:
-            raise CheckpointError(f"{path}: missing keys {missing[:5]}, unexpected keys {unexpected[:5]}")
-        # non-persistent buffers (e.g. the SVP's fixed position table) are rebuilt, not stored
-        for sub in module.modules():
-            if any(b.is_meta for b in sub.buffers(recurse=False)):
-                if not hasattr(sub, "rebuild_buffers"):
-                    raise CheckpointError(f"{path}: {type(sub).__name__} has buffers that are neither stored "
-                                          "nor rebuilt (define rebuild_buffers)")
-                sub.rebuild_buffers()
-        setattr(policy, name, module)
-    policy.components = tuple(c for c in ("coae", "vlm", "svp", "idm") if c in components)
-    policy.eval()
-    return policy
+    return Checkpoint(path=root, manifest=manifest, cfg=cfg, norm=norm)

@@ -1,4 +1,5 @@
-"""The `geact` command line: models, bench, demo (and, as other issues land, train/serve/worker)."""
+"""`geact models | bench | demo`: the server's own commands, added to the main app (geact_cli) by
+`register(app)` like every subsystem's; `geact train` and `geact toy` live in training/cli.py and toy/cli.py."""
 
 from __future__ import annotations
 
@@ -13,23 +14,7 @@ from rich.table import Table
 from geact_server.presets import PRESETS
 from geact_server.registry import UnknownNameError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="GE-Act 2.0: world-action model serving and training stack.")
 console = Console()
-
-
-def _register_subcommands() -> None:
-    """Commands that live beside their subsystems (training, ...) join the one `geact` app."""
-    from geact_server.toy.cli import register as register_toy
-    from geact_server.training.cli import register as register_train
-    from services.cli import register as register_services
-
-    from recipes.cli import register as register_recipe
-
-    register_train(app)
-    register_recipe(app)
-    register_toy(app)
-    register_services(app)
 
 
 PRESET_HELP = f"preset name, one of {PRESETS.names()}"
@@ -43,7 +28,6 @@ def _preset(name: str) -> str:
     return name
 
 
-@app.command()
 def models(preset: str = typer.Option("paper", help=PRESET_HELP, callback=_preset),
            as_json: bool = typer.Option(False, "--json", help="print one JSON object")) -> None:
     """Per-component sizes of a preset, built on the meta device (no weights, no download)."""
@@ -69,7 +53,6 @@ def models(preset: str = typer.Option("paper", help=PRESET_HELP, callback=_prese
     console.print(t)
 
 
-@app.command()
 def bench(preset: str = typer.Option("small", help=PRESET_HELP, callback=_preset),
           dtype: str = typer.Option("fp32,bf16", help="comma-separated: fp32, bf16 (autocast)"),
           repeats: int = typer.Option(20, min=1, help="timed inferences per dtype"),
@@ -113,9 +96,9 @@ def bench(preset: str = typer.Option("small", help=PRESET_HELP, callback=_preset
                           f"{r['svp_meanflow_vs_flow_matching']}x), IDM {ts['idm']:.0f} ms")
 
 
-@app.command()
 def demo(preset: str = typer.Option("small", help=PRESET_HELP, callback=_preset),
-         checkpoint: Optional[Path] = typer.Option(None, help="checkpoint directory (overrides --preset)"),
+         checkpoint: Optional[Path] = typer.Option(None, help="checkpoint directory, or a training run's folder "
+                                                  "(its latest checkpoint); overrides --preset"),
          vlm_path: Optional[Path] = typer.Option(None, help="local Qwen3.5 / text-encoder directory for grounding"),
          seed: int = typer.Option(0), as_json: bool = typer.Option(False, "--json")) -> None:
     """Run the in-process policy on a synthetic observation and print the chunk and timings."""
@@ -143,7 +126,6 @@ def demo(preset: str = typer.Option("small", help=PRESET_HELP, callback=_preset)
     console.print("timing ms:", {k: round(v, 1) for k, v in chunk.timing_ms.items()})
 
 
-_register_subcommands()
-
-if __name__ == "__main__":
-    app()
+def register(app: typer.Typer) -> None:
+    for command in (models, bench, demo):
+        app.command()(command)

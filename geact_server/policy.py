@@ -18,6 +18,7 @@ from torch import nn
 
 from geact_proto import ActionChunk, Observation, ValidationFailure, get_embodiment
 
+from geact_server.checkpoint import STORED, CheckpointError, read_checkpoint, write_checkpoint
 from geact_server.normalization import NormStats
 from geact_server.objectives.action_flow import sample_actions
 from geact_server.presets import PolicyConfig, get_preset
@@ -90,13 +91,40 @@ class Policy(nn.Module):
         return policy
 
     @classmethod
-    def from_checkpoint(cls, directory: str | Path, components: Collection[str] = COMPONENTS) -> "Policy":
-        from geact_server.checkpoint import load_policy
-        return load_policy(directory, components=components)
+    def from_checkpoint(cls, directory: str | Path, components: Collection[str] = COMPONENTS,
+                        verify: bool = True) -> "Policy":
+        """Load a checkpoint directory, or a training run's folder (its latest checkpoint, said on
+        stderr). The frozen VLM is rebuilt from the config (it is not stored); `verify` checks the
+        files against the manifest's sha256."""
+        ck = read_checkpoint(directory, verify=verify)
+        # The trained components are built on the meta device (no memory, no random init: the weights
+        # come from the files), then take the loaded tensors as their own (assign=True).
+        policy = cls(ck.cfg, norm=ck.norm, components=[c for c in components if c not in STORED])
+        for name in STORED:
+            if name not in components:
+                continue
+            with torch.device("meta"):
+                module = _component(name, ck.cfg)
+            missing, unexpected = module.load_state_dict(ck.tensors(name), strict=False, assign=True)
+            if missing or unexpected:
+                raise CheckpointError(f"{ck.file(name)}: missing keys {missing[:5]}, unexpected keys {unexpected[:5]}")
+            # non-persistent buffers (e.g. the SVP's fixed position table) are rebuilt, not stored
+            for sub in module.modules():
+                if any(b.is_meta for b in sub.buffers(recurse=False)):
+                    if not hasattr(sub, "rebuild_buffers"):
+                        raise CheckpointError(f"{ck.file(name)}: {type(sub).__name__} has buffers that are neither "
+                                              "stored nor rebuilt (define rebuild_buffers)")
+                    sub.rebuild_buffers()
+            setattr(policy, name, module)
+        policy.components = tuple(c for c in COMPONENTS if c in components)
+        policy.eval()
+        return policy
 
-    def save(self, directory: str | Path) -> Path:
-        from geact_server.checkpoint import save_policy
-        return save_policy(self, directory)
+    def save(self, directory: str | Path, dtype: Optional[torch.dtype] = None) -> Path:
+        """Write a checkpoint directory (geact_server.checkpoint); `dtype` (e.g. torch.float16)
+        stores the weights smaller, and loading casts them back to float32."""
+        return write_checkpoint(directory, self.cfg, self.model_name, {c: getattr(self, c) for c in STORED},
+                                self.norm, dtype=dtype)
 
     @property
     def model_name(self) -> str:

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from pathlib import Path
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Optional
 
 from geact_proto import EMBODIMENTS, MAX_ACTION_DIM
@@ -19,7 +19,6 @@ from geact_server.objectives.meanflow import MeanFlowConfig
 from geact_server.registry import Registry
 from geact_server.schedule import ScheduleConfig
 from geact_server.validation import require
-
 
 ACTION_FRAMES = ("absolute", "delta-joints")
 
@@ -45,14 +44,16 @@ class PolicyConfig:
                 f"equal to coae.latent_channels={c.latent_channels}", (s.latent_channels, i.latent_channels))
         require(tuple(s.latent_grid) == tuple(c.latent_grid), o, "svp.latent_grid",
                 f"coae.latent_grid={c.latent_grid}", s.latent_grid)
-        require(i.tokens_per_frame == c.tokens_per_frame, o, "idm.tokens_per_frame", str(c.tokens_per_frame), i.tokens_per_frame)
+        require(i.tokens_per_frame == c.tokens_per_frame, o, "idm.tokens_per_frame", str(c.tokens_per_frame),
+                i.tokens_per_frame)
         require(s.vlm_states == v.num_states, o, "svp.vlm_states", f"vlm.num_states={v.num_states}", s.vlm_states)
         require(s.vlm_dim == v.hidden_size, o, "svp.vlm_dim", f"vlm.hidden_size={v.hidden_size}", s.vlm_dim)
         require(s.frames == i.frames == self.schedule.frames, o, "svp/idm.frames",
                 f"1 + n_dense + n_sparse = {self.schedule.frames}", (s.frames, i.frames))
         require(i.dense == self.schedule.horizon, o, "idm.dense", f"schedule.horizon={self.schedule.horizon}", i.dense)
         require(s.views == i.views, o, "idm.views", f"svp.views={s.views}", i.views)
-        require(i.action_dim == MAX_ACTION_DIM, o, "idm.action_dim", f"{MAX_ACTION_DIM} (the padded width)", i.action_dim)
+        require(i.action_dim == MAX_ACTION_DIM, o, "idm.action_dim", f"{MAX_ACTION_DIM} (the padded width)",
+                i.action_dim)
         require(len(self.embodiments) <= i.num_embodiments, o, "embodiments",
                 f"at most idm.num_embodiments={i.num_embodiments}", self.embodiments)
         require(self.idm_steps >= 1, o, "idm_steps", ">= 1", self.idm_steps)

@@ -27,17 +27,14 @@ ARMS = ("action-only", "kaso", "e2e-pt", "e2e")
 
 def action_only_init(out: Path) -> Path:
     """The coae checkpoint with the IDM switched to current-latents-only (its IDM is untrained)."""
-    from geact_server.checkpoint import load_policy, save_policy
-    from geact_server.training.loop import resolve_checkpoint
+    from geact_server.policy import Policy, _component
 
-    p = load_policy(resolve_checkpoint(out / "coae"), components=("coae", "svp", "idm"))
+    p = Policy.from_checkpoint(out / "coae", components=("coae", "svp", "idm"))
     p.cfg = dataclasses.replace(p.cfg, name=p.cfg.name + "-action-only",
                                 idm=dataclasses.replace(p.cfg.idm, sees_future=False))
-    from geact_server.policy import _component
-
     p.idm = _component("idm", p.cfg)
     dst = out / "ablations" / "action-only" / "init"
-    return save_policy(p, dst)
+    return p.save(dst)
 
 
 def main() -> None:

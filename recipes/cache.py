@@ -14,12 +14,12 @@ def main() -> None:
     ap.add_argument("--data", action="append", required=True)
     ap.add_argument("--cache", required=True)
     a = ap.parse_args()
-    from geact_server.checkpoint import load_policy
     from geact_server.data import LatentCache, open_sources
-    from geact_server.training.loop import CountBar, resolve_checkpoint
+    from geact_server.policy import Policy
+    from geact_server.training.loop import CountBar
 
     torch.set_grad_enabled(False)
-    policy = load_policy(resolve_checkpoint(a.checkpoint), components=("coae",))
+    policy = Policy.from_checkpoint(a.checkpoint, components=("coae",))
     cache = LatentCache(a.cache, policy.coae, open_sources(a.data))
     with CountBar("latent cache", "episodes") as bar:
         cache.build(progress=bar.update)

@@ -11,8 +11,7 @@ from pathlib import Path
 
 import torch
 
-from geact_server.checkpoint import load_policy, save_policy
-from geact_server.training.loop import resolve_checkpoint
+from geact_server.policy import Policy
 
 PRETRAINED = ("coae", "svp", "idm")
 
@@ -21,8 +20,8 @@ def merge(svp_run: Path, idm_run: Path, out: Path) -> Path:
     """CoAE + SVP from the svp run, IDM from the idm run. Both started from the same coae
     checkpoint and computed the same data statistics; a mismatch means they did not, and co-training
     would then pair an IDM with latents or actions it was not trained on."""
-    a = load_policy(resolve_checkpoint(svp_run), components=PRETRAINED)
-    b = load_policy(resolve_checkpoint(idm_run), components=PRETRAINED)
+    a = Policy.from_checkpoint(svp_run, components=PRETRAINED)
+    b = Policy.from_checkpoint(idm_run, components=PRETRAINED)
     for name, x in a.coae.state_dict().items():
         if not torch.equal(x, b.coae.state_dict()[name]):
             raise ValueError(f"merge: the svp and idm runs used different CoAE weights ({name}); "
@@ -35,17 +34,17 @@ def merge(svp_run: Path, idm_run: Path, out: Path) -> Path:
     a.norm = b.norm
     if out.exists():
         shutil.rmtree(out)
-    return save_policy(a, out)
+    return a.save(out)
 
 
 def export(run: Path, out: Path, dtype: torch.dtype = torch.float16) -> Path:
     """The final training checkpoint without its optimizer state, weights in `dtype` (half
     precision fits the repository's 25 MB budget; the loader casts back to fp32)."""
-    policy = load_policy(resolve_checkpoint(run), components=PRETRAINED)
+    policy = Policy.from_checkpoint(run, components=PRETRAINED)
     tmp = out.with_name(out.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
-    save_policy(policy, tmp, dtype=dtype)
+    policy.save(tmp, dtype=dtype)
     if out.exists():
         card = out / "MODEL_CARD.md"
         if card.is_file():
@@ -79,25 +78,29 @@ def write_model_card(out: Path, state: dict) -> Path:
              "## Data", "",
              f"Scripted-expert demonstrations (`robot_client record`), {cfg['episodes']} per task: "
              + ", ".join(f"`{t}`" for t in cfg["tasks"]) + ".", "",
-             "Recording seeds (first seed per task; the recorder takes consecutive seeds and skips an expert failure):", ""]
+             "Recording seeds (first seed per task; the recorder takes consecutive seeds and skips an expert "
+             "failure):", ""]
     for task, seed in state.get("record_seeds", {}).items():
         kept = state.get("record_summary", {}).get(task, [])
         lines.append(f"- `{task}`: from {seed}" + (f", {len(kept)} episodes kept, seeds {kept[0]['seed']}.."
                                                    f"{kept[-1]['seed']}" if kept else ""))
     lines += ["", "Evaluation seeds start at "
               f"{cfg['eval_seed']} and stay below the recording range (robot_client/seeds.py).", "",
-              "## Training", "", "| stage | steps | batch | lr | warmup | wall time | final loss (mean of last 10 logs) |",
+              "## Training", "",
+              "| stage | steps | batch | lr | warmup | wall time | final loss (mean of last 10 logs) |",
               "|---|---|---|---|---|---|---|"]
     done = state.get("done", {})
     for stage in ("coae", "svp", "idm", "cotrain"):
         run, summ = cfg[stage], _stage_summary(out / stage)
         wall = done.get("svp+idm" if stage in ("svp", "idm") else stage, {}).get("seconds")
-        lines.append(f"| {stage} | {summ.get('steps', run['steps'])} | {run['batch']} | {run['lr']} | {run['warmup']} | "
+        lines.append(f"| {stage} | {summ.get('steps', run['steps'])} | {run['batch']} | {run['lr']} | "
+                     f"{run['warmup']} | "
                      f"{_mins(wall)} | {summ.get('final_loss_mean_last10', '-')} |")
     total = sum(v.get("seconds", 0) for v in done.values())
     lines += ["", "Wall time per step: " + ", ".join(f"{k} {_mins(v.get('seconds'))}" for k, v in done.items())
               + f"; total {_mins(total)}.", "",
-              f"Machine: {state.get('machine', {}).get('cpu', '?')}, {state.get('machine', {}).get('cores', '?')} cores "
+              f"Machine: {state.get('machine', {}).get('cpu', '?')}, "
+              f"{state.get('machine', {}).get('cores', '?')} cores "
               "(svp and idm train side by side, one thread each).", "",
               "## Evaluation (held-out seeds, through `geact serve`)", ""]
     lines += results.read_text().splitlines() if results.is_file() else ["(not evaluated yet)"]

@@ -22,9 +22,9 @@ import torch
 
 from geact_proto import get_embodiment
 
-from geact_server.checkpoint import load_policy
 from geact_server.data import TrainingData, collate, open_sources
 from geact_server.objectives.action_flow import sample_actions
+from geact_server.policy import Policy
 from geact_server.training.stages import encode_clip
 
 
@@ -35,7 +35,7 @@ def _gripper_dims(embodiment: str) -> list[int]:
 
 @torch.no_grad()
 def proxies(checkpoint: str, data: list[str], every: int = 15, batch: int = 4, seed: int = 0) -> dict:
-    policy = load_policy(checkpoint)
+    policy = Policy.from_checkpoint(checkpoint)
     policy.eval()
     sources = open_sources(data)
     emb = sources[0].embodiment

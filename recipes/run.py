@@ -182,7 +182,7 @@ class RecipeRun:
                    out: Optional[Path] = None, variant: Optional[str] = None) -> list[str]:
         """`geact train STAGE ...` into `out` (default <out>/<stage>), resuming it when it has a checkpoint."""
         out = out or self.out / stage
-        argv = [sys.executable, "-m", "geact_server.cli", "train", stage, "--preset", self.cfg.preset,
+        argv = [sys.executable, "-m", "geact_cli", "train", stage, "--preset", self.cfg.preset,
                 "--out", str(out), "--steps", str(run.steps), "--batch", str(run.batch), "--lr", str(run.lr),
                 "--warmup", str(run.warmup), "--no-progress", "--log-every", "10", "--ckpt-every", "100000",
                 "--ckpt-minutes", "4", *run.extra]
@@ -350,8 +350,14 @@ class Bars:
         self.tasks: dict[str, int] = {}
         self._last = 0.0
         if self.live:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-            from rich.progress import TimeRemainingColumn
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
 
             self.p = Progress(TextColumn("[bold]{task.description:<16}"), BarColumn(), MofNCompleteColumn(),
                               TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn())

@@ -38,6 +38,7 @@ def main() -> None:
     import torch
 
     from geact_proto import packb
+
     from geact_server.bench import synthetic_observation
     from geact_server.policy import Policy
     from services.launcher import ServeSettings, Stack, parse_replicas
@@ -91,7 +92,8 @@ def main() -> None:
         many_rps = a.robots * max(1, n // a.robots) * 2 / (time.perf_counter() - t0)
     finally:
         stack.stop()
-    out = {"preset": a.preset, "max_wait_ms": a.max_wait_ms, "replicas": a.replicas or "1 each", "inprocess_p50_ms": round(float(np.median(inproc)), 1),
+    out = {"preset": a.preset, "max_wait_ms": a.max_wait_ms, "replicas": a.replicas or "1 each",
+           "inprocess_p50_ms": round(float(np.median(inproc)), 1),
            "act_p50_ms": round(float(np.median(served)), 1), "act_p90_ms": round(float(np.percentile(served, 90)), 1),
            "overhead_ratio": round(float(np.median(served) / np.median(inproc)), 3),
            "one_robot_rps": round(one_rps, 2), f"{a.robots}_robots_rps": round(many_rps, 2),

@@ -1,5 +1,5 @@
 """`geact serve | worker | gateway`: plain functions with typer.Option defaults, plus
-`register(app)` so geact_server.cli can add them to the main `geact` app.
+`register(app)` so geact_cli can add them to the main `geact` app.
 
 Run standalone with `python -m services.cli ...` (the launcher starts its children that way).
 """
@@ -22,7 +22,8 @@ KINDS = list(WORKER_STAGES)
 
 
 def _source(preset: Optional[str], checkpoint: Optional[Path]) -> tuple[Optional[str], Optional[str]]:
-    """--checkpoint DIR, or --preset NAME (random weights), or neither: the shipped checkpoint."""
+    """--checkpoint DIR (a checkpoint, or a training run: its latest), or --preset NAME (random weights),
+    or neither: the shipped checkpoint."""
     if preset is not None and checkpoint is not None:
         raise typer.BadParameter("give one of --preset or --checkpoint, not both", param_hint="--preset/--checkpoint")
     if preset is None and checkpoint is None:
@@ -33,6 +34,10 @@ def _source(preset: Optional[str], checkpoint: Optional[Path]) -> tuple[Optional
             raise typer.BadParameter(f"no checkpoint under {SHIPPED_DIR} to serve by default: give --checkpoint DIR, "
                                      "or --preset NAME for random weights", param_hint="--preset/--checkpoint")
         print(f"serving the shipped checkpoint {checkpoint}", file=sys.stderr, flush=True)
+    elif checkpoint is not None:
+        from geact_server.checkpoint import resolve_checkpoint
+
+        checkpoint = resolve_checkpoint(checkpoint)  # a training run's folder: its latest checkpoint (said)
     if preset is not None:
         from geact_server.presets import PRESETS
         from geact_server.registry import UnknownNameError
@@ -50,7 +55,8 @@ def _logging(level: str) -> None:
 
 def serve(
     preset: Optional[str] = typer.Option(None, help="preset with RANDOM weights (debug, small, sim, paper)"),
-    checkpoint: Optional[Path] = typer.Option(None, help="checkpoint directory (default: the shipped checkpoints/sim)"),
+    checkpoint: Optional[Path] = typer.Option(None, help="checkpoint directory, or a training run's folder (its "
+                                                         "latest checkpoint); default: the shipped checkpoints/sim"),
     http_host: str = typer.Option("127.0.0.1", help="HTTP bind address (loopback by default)"),
     http_port: int = typer.Option(8000, help="HTTP port"),
     zenoh_listen: str = typer.Option(DEFAULT_ENDPOINT, help="Zenoh endpoint the gateway listens on"),
@@ -62,7 +68,8 @@ def serve(
     ready_timeout: float = typer.Option(180.0, help="seconds to wait for /readyz"),
     state_file: Optional[str] = typer.Option(None, help="write the children's pids here (JSON)"),
     openpi_port: Optional[int] = typer.Option(None, min=0, max=65535,
-                                              help="also serve openpi clients (websocket) on this port; off unless given"),
+                                              help="also serve openpi clients (websocket) on this port; "
+                                                   "off unless given"),
 ) -> None:
     """Start the gateway and every worker as separate processes; stop them all on Ctrl-C/SIGTERM."""
     from services.launcher import ServeSettings, parse_replicas, run_stack
@@ -85,7 +92,8 @@ def worker(
     listen: str = typer.Option("", help="Zenoh endpoint(s) to listen on (usually none)"),
     mode: str = typer.Option("peer", help="Zenoh mode: peer or client"),
     preset: Optional[str] = typer.Option(None, help="preset with random weights"),
-    checkpoint: Optional[Path] = typer.Option(None, help="checkpoint directory"),
+    checkpoint: Optional[Path] = typer.Option(None, help="checkpoint directory, or a training run's folder "
+                                                         "(its latest checkpoint)"),
     seed: int = typer.Option(0, help="weight seed for --preset"),
     worker_id: Optional[str] = typer.Option(None, help="id in liveliness/replica keys (default kind-host-pid)"),
     max_batch: int = typer.Option(8, min=1),

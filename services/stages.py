@@ -17,9 +17,23 @@ from typing import Any, Hashable, Sequence
 import numpy as np
 import torch
 
-from geact_proto import (IMAGE_SIZE, MAX_ACTION_DIM, DecodeRequest, DecodeResult, EncodeRequest, EncodeResult,
-                         GroundingRequest, GroundingResult, IdmRequest, IdmResult, PlanRequest, PlanResult, Stage,
-                         ValidationFailure, get_embodiment)
+from geact_proto import (
+    IMAGE_SIZE,
+    MAX_ACTION_DIM,
+    DecodeRequest,
+    DecodeResult,
+    EncodeRequest,
+    EncodeResult,
+    GroundingRequest,
+    GroundingResult,
+    IdmRequest,
+    IdmResult,
+    PlanRequest,
+    PlanResult,
+    Stage,
+    ValidationFailure,
+    get_embodiment,
+)
 from geact_proto.schemas._arrays import describe
 
 from geact_server.models.vlm import GroundingOutput

@@ -25,10 +25,19 @@ from typing import Any, Optional
 
 import msgpack
 
-from geact_proto import (DEFAULT_MAX_BYTES, WORKER_STAGES, ProtocolError, Stage, StageUnavailable,
-                         ValidationFailure, error_packb, liveliness_key, stage_key)
+from geact_proto import (
+    DEFAULT_MAX_BYTES,
+    WORKER_STAGES,
+    ProtocolError,
+    Stage,
+    StageUnavailable,
+    ValidationFailure,
+    error_packb,
+    liveliness_key,
+    stage_key,
+)
 
-from services.batching import BatchSettings, Batcher, Pending
+from services.batching import Batcher, BatchSettings, Pending
 from services.zconfig import ZenohSettings, open_session
 from services.zrpc import health_key, replica_key
 

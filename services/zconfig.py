@@ -1,99 +1,18 @@
-"""Zenoh session configuration: one builder for every process (gateway, workers, launcher, tests).
+"""The services' name for the Zenoh session builder, which lives in geact_proto.zconfig (the
+robot's Zenoh client uses it too). Kept so `from services.zconfig import ...` goes on working."""
 
-Why each setting (docs/design.md section 3, "Serving facts"):
-  * peer mode with multicast AND gossip scouting off: Docker and many lab networks have no
-    multicast, and gossip would make peers discover (and dial) each other's ephemeral ports;
-    explicit `tcp/127.0.0.1:PORT` endpoints make the topology exactly what was asked for;
-  * `connect/timeout_ms = -1` with `exit_on_failure = false`: a worker started before the gateway
-    (or one whose gateway restarts) keeps retrying in the background instead of failing open;
-  * the shared-memory pool is raised to 128 MiB so 10 MB payloads (decoded frames, paper-size
-    VLM states) take the zero-copy path instead of falling back to the TCP copy;
-  * `mode: router` lets a plain Python session stand in for zenohd locally (no zenohd is
-    installable here); compose.yaml uses the official router image instead.
-"""
+from geact_proto.zconfig import (
+    DEFAULT_ENDPOINT,
+    SHM_POOL_BYTES,
+    SWITCH_INTERVAL_S,
+    Mode,
+    ZenohSettings,
+    build_config,
+    config_dict,
+    explicit_endpoints,
+    open_session,
+    zenoh_config,
+)
 
-from __future__ import annotations
-
-import json
-import sys
-from contextlib import contextmanager
-from dataclasses import dataclass
-from typing import Iterator, Literal
-
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-SHM_POOL_BYTES = 128 * 1024 * 1024
-# A busy pure-Python thread (the batcher, uvicorn) otherwise holds the GIL for 5 ms slices and
-# inflates a 0.3 ms Zenoh round trip to ~10 ms (measured, docs/design.md section 3).
-SWITCH_INTERVAL_S = 0.0005
-
-Mode = Literal["peer", "router", "client"]
-
-
-@dataclass(frozen=True)
-class ZenohSettings:
-    mode: Mode = "peer"
-    listen: tuple[str, ...] = ()
-    connect: tuple[str, ...] = ()
-    shm_pool_bytes: int = SHM_POOL_BYTES
-    shared_memory: bool = True
-    retry_init_ms: int = 200  # reconnect quickly when a peer (the gateway) comes back
-    retry_max_ms: int = 1000
-
-    def __post_init__(self) -> None:
-        if self.mode not in ("peer", "router", "client"):
-            raise ValueError(f"ZenohSettings.mode: expected 'peer', 'router' or 'client', got {self.mode!r}")
-        for ep in (*self.listen, *self.connect):
-            if not isinstance(ep, str) or "/" not in ep:
-                raise ValueError(f"ZenohSettings: an endpoint looks like 'tcp/127.0.0.1:7447', got {ep!r}")
-        if self.mode == "client" and not self.connect:
-            raise ValueError("ZenohSettings: mode 'client' needs at least one connect endpoint")
-        if self.shm_pool_bytes < 1 << 20:
-            raise ValueError(f"ZenohSettings.shm_pool_bytes: expected >= 1 MiB, got {self.shm_pool_bytes}")
-
-    @classmethod
-    def from_strings(cls, listen: str | None = None, connect: str | None = None, mode: str = "peer") -> "ZenohSettings":
-        """Comma-separated endpoint lists, as the CLI takes them."""
-        split = lambda s: tuple(x.strip() for x in (s or "").split(",") if x.strip())  # noqa: E731
-        return cls(mode=mode, listen=split(listen), connect=split(connect))  # type: ignore[arg-type]
-
-
-def config_dict(s: ZenohSettings) -> dict[str, object]:
-    """The settings as (json5 path -> value), also used by tests and the docs."""
-    out: dict[str, object] = {
-        "mode": s.mode,
-        "scouting/multicast/enabled": False,
-        "scouting/gossip/enabled": False,
-        "listen/endpoints": list(s.listen),
-        "connect/endpoints": list(s.connect),
-        "transport/shared_memory/enabled": s.shared_memory,
-        "transport/shared_memory/transport_optimization/pool_size": s.shm_pool_bytes,
-    }
-    if s.connect:
-        out["connect/timeout_ms"] = -1
-        out["connect/exit_on_failure"] = False
-        out["connect/retry"] = {"period_init_ms": s.retry_init_ms, "period_max_ms": s.retry_max_ms,
-                                "period_increase_factor": 2}
-    return out
-
-
-def build_config(s: ZenohSettings):
-    import zenoh
-
-    cfg = zenoh.Config()
-    for path, value in config_dict(s).items():
-        cfg.insert_json5(path, json.dumps(value))
-    return cfg
-
-
-@contextmanager
-def open_session(s: ZenohSettings) -> Iterator[object]:
-    """A session that is always closed: an unclosed session with declared entities hangs the
-    interpreter at exit (docs/design.md section 3)."""
-    import zenoh
-
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
-    session = zenoh.open(build_config(s))
-    try:
-        yield session
-    finally:
-        session.close()
+__all__ = ["DEFAULT_ENDPOINT", "SHM_POOL_BYTES", "SWITCH_INTERVAL_S", "Mode", "ZenohSettings", "build_config",
+           "config_dict", "explicit_endpoints", "open_session", "zenoh_config"]

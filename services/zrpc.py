@@ -12,10 +12,10 @@ import time
 from dataclasses import dataclass
 from typing import Any, Optional
 
+import msgpack
+
 from geact_proto import KEY_PREFIX, StageTimeout, StageUnavailable, stage_key
 from geact_proto.keys import check_key_chunk
-
-import msgpack
 
 
 def replica_key(stage: str, worker_id: str) -> str:

@@ -24,7 +24,8 @@ ACTION_STD_FLOOR = 1e-2
 CONSTANT_ACTION_STD = 1e-4  # held exactly: a model error of 1 std moves it by 0.1 mrad
 
 
-def _mean_std(chunks: list[np.ndarray], dof: int, floor: float, constant_std: float) -> tuple[torch.Tensor, torch.Tensor]:
+def _mean_std(chunks: list[np.ndarray], dof: int, floor: float,
+              constant_std: float) -> tuple[torch.Tensor, torch.Tensor]:
     mean, std = torch.zeros(MAX_ACTION_DIM), torch.ones(MAX_ACTION_DIM)
     if chunks:
         a = np.concatenate(chunks).astype(np.float64)

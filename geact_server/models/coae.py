@@ -17,13 +17,12 @@ import json
 import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import TYPE_CHECKING, Any, Iterable, Mapping
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # diffusers is imported where a model is built: config-only users start fast
     from diffusers import AutoencoderDC

@@ -37,9 +37,9 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
-from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # diffusers is imported where a model is built: config-only users start fast
     from diffusers import AutoencoderDC

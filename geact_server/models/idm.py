@@ -38,10 +38,12 @@ class IDMConfig:
 
     def __post_init__(self) -> None:
         o = "IDMConfig"
-        require(self.width > 0 and self.width % self.heads == 0, o, "width", f"a positive multiple of heads={self.heads}", self.width)
+        require(self.width > 0 and self.width % self.heads == 0, o, "width",
+                f"a positive multiple of heads={self.heads}", self.width)
         require(self.blocks >= 1, o, "blocks", ">= 1", self.blocks)
         require(1 <= self.action_dim <= 64, o, "action_dim", "1..64", self.action_dim)
-        require(self.dense >= 1 and self.sparse >= 0, o, "dense/sparse", "dense >= 1, sparse >= 0", (self.dense, self.sparse))
+        require(self.dense >= 1 and self.sparse >= 0, o, "dense/sparse", "dense >= 1, sparse >= 0",
+                (self.dense, self.sparse))
         require(self.num_embodiments >= 1, o, "num_embodiments", ">= 1", self.num_embodiments)
 
     @property
@@ -74,7 +76,8 @@ class IDM(nn.Module):
         self.t_embed = TimeEmbedder(d, cfg.freq_dim)
         self.embodiment = nn.Embedding(cfg.num_embodiments, d)
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 6 * d))
-        self.blocks = nn.ModuleList(AdaLNSingleBlock(d, cfg.heads, ctx_dim=c, mlp_ratio=cfg.mlp_ratio) for _ in range(cfg.blocks))
+        self.blocks = nn.ModuleList(AdaLNSingleBlock(d, cfg.heads, ctx_dim=c, mlp_ratio=cfg.mlp_ratio)
+                                    for _ in range(cfg.blocks))
         self.out = FinalLayer(d, cfg.action_dim)
         init_linear(self)
         nn.init.normal_(self.ada[1].weight, std=0.02)

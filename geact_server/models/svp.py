@@ -45,14 +45,16 @@ class SVPConfig:
 
     def __post_init__(self) -> None:
         o = "SVPConfig"
-        require(self.width > 0 and self.width % self.heads == 0, o, "width", f"a positive multiple of heads={self.heads}", self.width)
+        require(self.width > 0 and self.width % self.heads == 0, o, "width",
+                f"a positive multiple of heads={self.heads}", self.width)
         require(self.shared_blocks >= 1, o, "shared_blocks", ">= 1", self.shared_blocks)
         require(self.head_blocks >= 1, o, "head_blocks", ">= 1", self.head_blocks)
         require(1 <= self.views <= 8, o, "views", "1..8", self.views)
         require(1 <= self.cond_frames < self.frames, o, "cond_frames", f"1..{self.frames - 1}", self.cond_frames)
         require(self.cross_view_every >= 1, o, "cross_view_every", ">= 1", self.cross_view_every)
         require(self.vlm_states >= 1, o, "vlm_states", ">= 1", self.vlm_states)
-        require(len(self.latent_grid) == 2 and min(self.latent_grid) >= 1, o, "latent_grid", "(h, w) >= 1", self.latent_grid)
+        require(len(self.latent_grid) == 2 and min(self.latent_grid) >= 1, o, "latent_grid", "(h, w) >= 1",
+                self.latent_grid)
 
     @property
     def tokens_per_frame(self) -> int:
@@ -113,9 +115,12 @@ class SVP(nn.Module):
         self.r_embed = TimeEmbedder(d, cfg.freq_dim, zero_init=True)
         self.view_embed = nn.Parameter(torch.randn(cfg.views, d) * 0.02)
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 6 * d))  # adaLN-single: shared by all blocks
-        self.trunk = nn.ModuleList(AdaLNSingleBlock(d, cfg.heads, mlp_ratio=cfg.mlp_ratio) for _ in range(cfg.shared_blocks))
-        self.u_blocks = nn.ModuleList(AdaLNSingleBlock(d, cfg.heads, mlp_ratio=cfg.mlp_ratio) for _ in range(cfg.head_blocks))
-        self.v_blocks = nn.ModuleList(AdaLNSingleBlock(d, cfg.heads, mlp_ratio=cfg.mlp_ratio) for _ in range(cfg.head_blocks))
+        self.trunk = nn.ModuleList(AdaLNSingleBlock(d, cfg.heads, mlp_ratio=cfg.mlp_ratio)
+                                   for _ in range(cfg.shared_blocks))
+        self.u_blocks = nn.ModuleList(AdaLNSingleBlock(d, cfg.heads, mlp_ratio=cfg.mlp_ratio)
+                                      for _ in range(cfg.head_blocks))
+        self.v_blocks = nn.ModuleList(AdaLNSingleBlock(d, cfg.heads, mlp_ratio=cfg.mlp_ratio)
+                                      for _ in range(cfg.head_blocks))
         self.u_out = FinalLayer(d, cfg.latent_channels)
         self.v_out = FinalLayer(d, cfg.latent_channels)
         self._init_weights()

@@ -40,9 +40,17 @@ from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLIm
 from transformers.models.qwen3_5.tokenization_qwen3_5 import PRETOKENIZE_REGEX, Qwen3_5Tokenizer
 
 from .vlm_configs import (  # noqa: F401  (re-exported)
-    IM_END, IM_START, IMAGE_PAD, PAD, SPECIAL_TOKENS, TINY_VOCAB, VIDEO_PAD, VISION_END,
-    VISION_START, tiny_qwen35_config)
-
+    IM_END,
+    IM_START,
+    IMAGE_PAD,
+    PAD,
+    SPECIAL_TOKENS,
+    TINY_VOCAB,
+    VIDEO_PAD,
+    VISION_END,
+    VISION_START,
+    tiny_qwen35_config,
+)
 
 # A small built-in corpus: enough merges that common instruction words are single tokens.
 _CORPUS = """\

@@ -22,8 +22,8 @@ Config, presets and meta-device counting live in vlm_configs.py and are re-expor
 from __future__ import annotations
 
 import abc
-import threading
 import os
+import threading
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -33,10 +33,10 @@ from torch import nn
 from transformers import AutoModel, AutoModelForImageTextToText, AutoTokenizer
 
 from geact_proto.errors import ValidationFailure
+
 from geact_server.validation import ConfigError
 
-from .tiny_qwen import (IM_END, IM_START, IMAGE_PAD, VISION_END, VISION_START, load_qwen35_processor,
-                        tiny_qwen35)
+from .tiny_qwen import IM_END, IM_START, IMAGE_PAD, VISION_END, VISION_START, load_qwen35_processor, tiny_qwen35
 from .vlm_configs import (  # noqa: F401  (re-exported)
     PAPER_VLM_PARAMS,
     VLM_PRESETS,

@@ -53,11 +53,13 @@ def register(app: typer.Typer) -> None:
               workers: int = typer.Option(0, min=0, hidden=True),
               keep_decoded: int = typer.Option(0, min=0, help="episodes kept decoded in memory"),
               progress: bool = typer.Option(True, "--progress/--no-progress")) -> None:
-        """Train one stage (App. B recipes); multi-GPU: `torchrun --nproc-per-node N -m geact_server.cli train ...`."""
+        """Train one stage (App. B recipes); multi-GPU: `torchrun --nproc-per-node N -m geact_cli train ...`."""
+        from geact_proto.dataset import DatasetError
+
         from geact_server.data.samples import NoUsableSamples
         from geact_server.registry import UnknownNameError
-        from geact_server.training.loop import TrainConfig, TrainingStopped, train as run
-        from geact_proto.dataset import DatasetError
+        from geact_server.training.loop import TrainConfig, TrainingStopped
+        from geact_server.training.loop import train as run
 
         if stage not in STAGES:
             raise typer.BadParameter(f"expected one of {list(STAGES)}, got {stage!r}", param_hint="STAGE")

@@ -2,7 +2,7 @@
 a JSONL log of every loss term, a progress bar, periodic checkpoints and exact resume.
 
     <out>/log.jsonl                         one line per logged step
-    <out>/checkpoints/step-0000100/         Policy checkpoint (save_policy) + train_state.{json,safetensors}
+    <out>/checkpoints/step-0000100/         Policy checkpoint (Policy.save) + train_state.{json,safetensors}
     <out>/latest.json                       {"step": 100, "path": "checkpoints/step-0000100"}
 """
 
@@ -23,16 +23,15 @@ from typing import Optional
 import torch
 import torch.distributed as dist
 
-from geact_server.checkpoint import load_policy, save_policy
+from geact_server.checkpoint import latest_checkpoint
 from geact_server.data import LatentCache, ResumableSampler, TrainingData, collate, compute_norm_stats, open_sources
 from geact_server.data.samples import STAGES, SampleConfig
+from geact_server.models.coae_transfer import TRANSFER_INITS
 from geact_server.normalization import NormStats
 from geact_server.policy import Policy
-from geact_server.models.coae_transfer import TRANSFER_INITS
 from geact_server.training.optim import GRAD_CLIP, build_optimizer, cooldown_steps, lr_at, set_lr
 from geact_server.training.stages import STAGE_CLASSES, CoAEStage, compute_latent_stats
-from geact_server.training.state import (load_train_state, module_state, optimizer_load, restore_rng,
-                                         save_train_state)
+from geact_server.training.state import load_train_state, module_state, optimizer_load, restore_rng, save_train_state
 
 # Paper recipes (App. B.3-B.5); CoAE's are not given in the paper (ours).
 STAGE_DEFAULTS = {"coae": dict(batch=8, lr=1e-4, warmup=1000), "svp": dict(batch=8, lr=1e-4, warmup=20_000),
@@ -112,14 +111,6 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.dcae_transfer: expected one of {TRANSFER_INITS}, got {self.dcae_transfer!r}")
 
 
-def resolve_checkpoint(path: str | Path) -> Path:
-    """A Policy checkpoint dir, or a training --out dir (its latest checkpoint)."""
-    p = Path(path)
-    if (p / "latest.json").is_file():
-        return p / json.loads((p / "latest.json").read_text())["path"]
-    return p
-
-
 class Trainer:
     def __init__(self, cfg: TrainConfig, policy: Optional[Policy] = None):
         self.cfg = cfg
@@ -134,7 +125,7 @@ class Trainer:
         # 2. policy
         comps = ("coae", "svp", "idm") + (("vlm",) if cfg.stage in NEEDS_VLM else ())
         if policy is None:
-            policy = (load_policy(resolve_checkpoint(cfg.init), components=comps) if cfg.init
+            policy = (Policy.from_checkpoint(cfg.init, components=comps) if cfg.init
                       else Policy.from_preset(cfg.preset, seed=cfg.seed, components=comps))
         notes = list(cfg.notes)
         if cfg.init_dcae and not cfg.resume:  # Sec. 3.1: CoAE starts from DC-AE (a resume reloads its own)
@@ -292,7 +283,7 @@ class Trainer:
         if self.rank != 0:
             return None
         d = self.out / "checkpoints" / f"step-{self.step:07d}"
-        save_policy(self.policy, d)
+        self.policy.save(d)
         gens = self.stage.generators() if hasattr(self.stage, "generators") else {}
         save_train_state(d, self.step, {"next_batch": self.step, **{k: v for k, v in self.sampler.state_dict().items()
                                                                      if k != "next_batch"}},
@@ -307,9 +298,9 @@ class Trainer:
         latest = self.out / "latest.json"
         if not latest.is_file():
             raise FileNotFoundError(f"--resume: {latest} not found (nothing to resume in {self.out})")
-        d = resolve_checkpoint(self.out)
+        d = latest_checkpoint(self.out)
         meta, tensors = load_train_state(d)
-        ck = load_policy(d, components=("coae", "svp", "idm"))
+        ck = Policy.from_checkpoint(d, components=("coae", "svp", "idm"))
         for comp in ("coae", "svp", "idm"):
             getattr(self.policy, comp).load_state_dict(getattr(ck, comp).state_dict())
         self.policy.norm = ck.norm
@@ -359,7 +350,7 @@ class Trainer:
                 bar.close()
             if log:
                 log.close()
-        return resolve_checkpoint(self.out)
+        return latest_checkpoint(self.out) or self.out
 
 
 def _jsonable(d: dict) -> dict:

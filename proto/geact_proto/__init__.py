@@ -4,22 +4,81 @@ Depends on numpy, msgpack and pydantic only (ml_dtypes optional, for bfloat16), 
 install it alone (docs/design.md section 5.4).
 """
 
-from geact_proto.codec import (ARRAY_EXT_CODE, DEFAULT_MAX_BYTES, DTYPE_NAMES, decode_array, encode_array,
-                               packb, unpackb)
-from geact_proto.constants import (CONTROL_HZ, DENSE_ACTIONS, DT, EXECUTE_N, IMAGE_SIZE, MAX_ACTION_DIM,
-                                   MAX_INSTRUCTION_CHARS, PREDICTED_FRAMES, PROTOCOL_VERSION, SPARSE_ACTIONS)
-from geact_proto.embodiments import (EMBODIMENT_REGISTRY, EMBODIMENTS, Embodiment, embodiment_names,
-                                     get_embodiment, pad_to_model, unpad)
-from geact_proto.errors import (CodecError, ErrorCode, ErrorEnvelope, InternalError, PayloadTooLarge,
-                                ProtocolError, ProtocolMismatch, StageTimeout, StageUnavailable, Unauthenticated,
-                                UnsupportedMedia, ValidationFailure, error_from_envelope)
-from geact_proto.keys import (ACTION_KEY_TEMPLATE, KEY_PREFIX, OBSERVATION_KEY_TEMPLATE, PIPELINE, WORKER_STAGES,
-                              Stage, action_key, liveliness_key, liveliness_selector, observation_key,
-                              parse_liveliness_key, stage_key)
-from geact_proto.schemas import (ActionChunk, ChunkInfo, DecodeRequest, DecodeResult, EmbodimentInfo,
-                                 EncodeRequest, EncodeResult, GroundingRequest, GroundingResult, IdmRequest,
-                                 IdmResult, Metadata, Observation, PlanRequest, PlanResult, StageRequest,
-                                 StageResult, WireError, WireModel, error_packb, is_error_reply, raise_if_error)
+from geact_proto.codec import ARRAY_EXT_CODE, DEFAULT_MAX_BYTES, DTYPE_NAMES, decode_array, encode_array, packb, unpackb
+from geact_proto.constants import (
+    CONTROL_HZ,
+    DENSE_ACTIONS,
+    DT,
+    EXECUTE_N,
+    IMAGE_SIZE,
+    MAX_ACTION_DIM,
+    MAX_INSTRUCTION_CHARS,
+    PREDICTED_FRAMES,
+    PROTOCOL_VERSION,
+    SPARSE_ACTIONS,
+)
+from geact_proto.embodiments import (
+    EMBODIMENT_REGISTRY,
+    EMBODIMENTS,
+    Embodiment,
+    embodiment_names,
+    get_embodiment,
+    pad_to_model,
+    unpad,
+)
+from geact_proto.errors import (
+    CodecError,
+    ErrorCode,
+    ErrorEnvelope,
+    InternalError,
+    PayloadTooLarge,
+    ProtocolError,
+    ProtocolMismatch,
+    StageTimeout,
+    StageUnavailable,
+    Unauthenticated,
+    UnsupportedMedia,
+    ValidationFailure,
+    error_from_envelope,
+)
+from geact_proto.keys import (
+    ACTION_KEY_TEMPLATE,
+    KEY_PREFIX,
+    OBSERVATION_KEY_TEMPLATE,
+    PIPELINE,
+    WORKER_STAGES,
+    Stage,
+    action_key,
+    liveliness_key,
+    liveliness_selector,
+    observation_key,
+    parse_liveliness_key,
+    stage_key,
+)
+from geact_proto.schemas import (
+    ActionChunk,
+    ChunkInfo,
+    DecodeRequest,
+    DecodeResult,
+    EmbodimentInfo,
+    EncodeRequest,
+    EncodeResult,
+    GroundingRequest,
+    GroundingResult,
+    IdmRequest,
+    IdmResult,
+    Metadata,
+    Observation,
+    PlanRequest,
+    PlanResult,
+    StageRequest,
+    StageResult,
+    WireError,
+    WireModel,
+    error_packb,
+    is_error_reply,
+    raise_if_error,
+)
 
 __all__ = [
     # errors

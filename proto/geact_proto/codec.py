@@ -111,7 +111,8 @@ def decode_array(ext: msgpack.ExtType | bytes, *, field: str = "array", copy: bo
     else:
         data = ext
     if not isinstance(data, (bytes, bytearray)) or len(data) < 1:
-        raise CodecError(field, "an encoded array", f"{len(data) if isinstance(data, (bytes, bytearray)) else type(data).__name__} bytes")
+        got = len(data) if isinstance(data, (bytes, bytearray)) else type(data).__name__
+        raise CodecError(field, "an encoded array", f"{got} bytes")
     hlen = data[0]
     if len(data) < 1 + hlen:
         raise CodecError(field, f"an array header of {hlen} bytes", f"{len(data) - 1} bytes")

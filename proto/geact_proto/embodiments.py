@@ -36,7 +36,8 @@ class Embodiment:
 
     def __post_init__(self) -> None:
         if not 1 <= self.dof <= MAX_ACTION_DIM:
-            raise ValidationFailure(f"{self.name}.dof", f"1..{MAX_ACTION_DIM} (the model pads to {MAX_ACTION_DIM})", self.dof)
+            raise ValidationFailure(f"{self.name}.dof", f"1..{MAX_ACTION_DIM} (the model pads to {MAX_ACTION_DIM})",
+                                    self.dof)
         if len(self.joint_names) != self.dof:
             raise ValidationFailure(f"{self.name}.joint_names", f"{self.dof} names (one per dof)",
                                     f"{len(self.joint_names)} names")

@@ -23,6 +23,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from geact_proto import DENSE_ACTIONS, ActionChunk, Observation, ProtocolError, ValidationFailure
+
 from robot_client.control.metrics import EpisodeResult
 from robot_client.control.policy import Policy, PolicyGaveUp
 from robot_client.sim.env import VIEWS, SimEnv

@@ -18,8 +18,18 @@ from typing import Any, Optional
 
 import numpy as np
 
-from geact_proto import (DENSE_ACTIONS, DT, EXECUTE_N, ActionChunk, ErrorCode, Observation, ProtocolError,
-                         StageUnavailable, ValidationFailure, get_embodiment)
+from geact_proto import (
+    DENSE_ACTIONS,
+    DT,
+    EXECUTE_N,
+    ActionChunk,
+    ErrorCode,
+    Observation,
+    ProtocolError,
+    StageUnavailable,
+    ValidationFailure,
+    get_embodiment,
+)
 from geact_proto.schemas._base import raise_if_error
 
 

@@ -11,6 +11,7 @@ from typing import Callable, Optional, Protocol
 import numpy as np
 
 from geact_proto import DENSE_ACTIONS, EXECUTE_N, SPARSE_ACTIONS, ActionChunk, Observation
+
 from robot_client.experts import make_expert
 from robot_client.sim.env import SimEnv
 from robot_client.tasks.base import Goal

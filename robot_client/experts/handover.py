@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from robot_client.experts.grasp import CLOSED, OPEN, back_off, grasp_headings, grasp_z, object_yaw
-from robot_client.experts.plan import BASES, Planner, PlanError
+from robot_client.experts.plan import BASES, PlanError, Planner
 from robot_client.sim.env import SimEnv
 from robot_client.sim.robot import HOME, arm_slice
 from robot_client.tasks.base import PassGoal

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from robot_client.experts.grasp import back_off, grasp_headings, pick
-from robot_client.experts.plan import Planner, PlanError
+from robot_client.experts.plan import PlanError, Planner
 from robot_client.sim.env import SimEnv
 from robot_client.tasks.base import PickGoal
 

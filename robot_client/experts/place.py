@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from robot_client.experts.grasp import CLOSED, OPEN, back_off, grasp_headings, object_spec, pick
-from robot_client.experts.plan import Planner, PlanError
+from robot_client.experts.plan import PlanError, Planner
 from robot_client.sim.env import SimEnv
 from robot_client.tasks.base import PlaceGoal
 

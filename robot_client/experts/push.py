@@ -10,7 +10,7 @@ import math
 import numpy as np
 
 from robot_client.experts.grasp import CLOSED, SAFE_Z, back_off, object_spec
-from robot_client.experts.plan import Planner, PlanError, natural_heading, wrap
+from robot_client.experts.plan import PlanError, Planner, natural_heading, wrap
 from robot_client.sim.env import SimEnv
 from robot_client.sim.robot import HOME, arm_slice
 from robot_client.tasks.base import PushGoal

@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 
 from geact_proto import IMAGE_SIZE, get_embodiment
+
 from robot_client.sim.robot import EMBODIMENT, HOME, SIDES, RobotIndex
 from robot_client.sim.scene import SUBSTEPS, SceneSpec, build_model
 

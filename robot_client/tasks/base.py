@@ -77,7 +77,8 @@ class OOD:
             elif key in ("positions", "position_scale"):
                 kw["position_scale"] = float(val or 1.3)
             else:
-                raise ValueError(f"--ood: unknown switch {key!r}; expected lighting, texture, distractors=N, positions=S")
+                raise ValueError(f"--ood: unknown switch {key!r}; expected lighting, texture, distractors=N, "
+                                 "positions=S")
         return cls(**kw)
 
 

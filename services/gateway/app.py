@@ -18,8 +18,17 @@ from fastapi import Depends, FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from geact_proto import (ACTION_KEY_TEMPLATE, OBSERVATION_KEY_TEMPLATE, PayloadTooLarge, ProtocolError,
-                         StageUnavailable, Unauthenticated, Metadata, WireError, action_key)
+from geact_proto import (
+    ACTION_KEY_TEMPLATE,
+    OBSERVATION_KEY_TEMPLATE,
+    Metadata,
+    PayloadTooLarge,
+    ProtocolError,
+    StageUnavailable,
+    Unauthenticated,
+    WireError,
+    action_key,
+)
 
 from services.gateway.console import ConsoleStore, add_console_routes
 from services.gateway.errors import error_body, status_of

@@ -9,8 +9,7 @@ import asyncio
 import logging
 from typing import Any, Awaitable, Callable
 
-from geact_proto import (OBSERVATION_KEY_TEMPLATE, ProtocolError, ValidationFailure, WireError, action_key,
-                         unpackb)
+from geact_proto import OBSERVATION_KEY_TEMPLATE, ProtocolError, ValidationFailure, WireError, action_key, unpackb
 from geact_proto.keys import check_robot_id
 
 from services.drain import DrainedSubscriber

@@ -31,8 +31,18 @@ from dataclasses import dataclass
 from http import HTTPStatus
 from typing import Any, Optional
 
-from geact_proto import (ACTION_KEY_TEMPLATE, EMBODIMENT_REGISTRY, IMAGE_SIZE, OBSERVATION_KEY_TEMPLATE, Metadata,
-                         ProtocolError, Unauthenticated, ValidationFailure, WireError, get_embodiment)
+from geact_proto import (
+    ACTION_KEY_TEMPLATE,
+    EMBODIMENT_REGISTRY,
+    IMAGE_SIZE,
+    OBSERVATION_KEY_TEMPLATE,
+    Metadata,
+    ProtocolError,
+    Unauthenticated,
+    ValidationFailure,
+    WireError,
+    get_embodiment,
+)
 
 from services.gateway import openpi_obs
 

@@ -18,9 +18,26 @@ from typing import Any, Optional
 
 import numpy as np
 
-from geact_proto import (PIPELINE, ActionChunk, DecodeRequest, DecodeResult, EncodeRequest, EncodeResult, ErrorCode,
-                         GroundingRequest, GroundingResult, IdmRequest, IdmResult, Observation, PlanRequest,
-                         PlanResult, ProtocolError, Stage, StageTimeout, StageUnavailable)
+from geact_proto import (
+    PIPELINE,
+    ActionChunk,
+    DecodeRequest,
+    DecodeResult,
+    EncodeRequest,
+    EncodeResult,
+    ErrorCode,
+    GroundingRequest,
+    GroundingResult,
+    IdmRequest,
+    IdmResult,
+    Observation,
+    PlanRequest,
+    PlanResult,
+    ProtocolError,
+    Stage,
+    StageTimeout,
+    StageUnavailable,
+)
 
 from services.gateway.metrics import Metrics
 from services.gateway.replicas import ReplicaTracker

@@ -107,7 +107,7 @@ def assert_content_matches_what_was_fed(ds: LeRobotReader) -> None:
 
 def assert_trains(root: Path, tmp_path: Path) -> None:
     """svp and cotrain (which need instructions) and idm each run a step with `geact train`."""
-    from geact_server.cli import app
+    from geact_cli import app
 
     runner = CliRunner()
     for stage in ("svp", "idm", "cotrain"):

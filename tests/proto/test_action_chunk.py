@@ -8,8 +8,17 @@ from typing import Any
 import numpy as np
 import pytest
 
-from geact_proto import (DENSE_ACTIONS, DT, EXECUTE_N, PROTOCOL_VERSION, SPARSE_ACTIONS, ActionChunk, ErrorCode,
-                         ValidationFailure, get_embodiment)
+from geact_proto import (
+    DENSE_ACTIONS,
+    DT,
+    EXECUTE_N,
+    PROTOCOL_VERSION,
+    SPARSE_ACTIONS,
+    ActionChunk,
+    ErrorCode,
+    ValidationFailure,
+    get_embodiment,
+)
 
 from tests.proto.conftest import image
 
@@ -64,7 +73,8 @@ def test_validate_for_every_embodiment(embodiment: str) -> None:
             with pytest.raises(ValidationFailure) as info:
                 chunk.validate_for(other)
             assert info.value.field == "actions"
-            assert info.value.envelope.expected == f"float32 array of shape (52, {get_embodiment(other).dof}) for {other}"
+            want = f"float32 array of shape (52, {get_embodiment(other).dof}) for {other}"
+            assert info.value.envelope.expected == want
             assert info.value.envelope.received == f"float32 array of shape (52, {emb.dof})"
 
 

@@ -5,8 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from geact_proto import (EMBODIMENT_REGISTRY, EMBODIMENTS, MAX_ACTION_DIM, Embodiment, ErrorCode,
-                         ValidationFailure, embodiment_names, get_embodiment, pad_to_model, unpad)
+from geact_proto import (
+    EMBODIMENT_REGISTRY,
+    EMBODIMENTS,
+    MAX_ACTION_DIM,
+    Embodiment,
+    ErrorCode,
+    ValidationFailure,
+    embodiment_names,
+    get_embodiment,
+    pad_to_model,
+    unpad,
+)
 
 
 def test_registry_contents() -> None:

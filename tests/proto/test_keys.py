@@ -4,9 +4,21 @@ from __future__ import annotations
 
 import pytest
 
-from geact_proto import (ACTION_KEY_TEMPLATE, KEY_PREFIX, OBSERVATION_KEY_TEMPLATE, PIPELINE, WORKER_STAGES, Stage,
-                         ValidationFailure, action_key, liveliness_key, liveliness_selector, observation_key,
-                         parse_liveliness_key, stage_key)
+from geact_proto import (
+    ACTION_KEY_TEMPLATE,
+    KEY_PREFIX,
+    OBSERVATION_KEY_TEMPLATE,
+    PIPELINE,
+    WORKER_STAGES,
+    Stage,
+    ValidationFailure,
+    action_key,
+    liveliness_key,
+    liveliness_selector,
+    observation_key,
+    parse_liveliness_key,
+    stage_key,
+)
 
 
 def test_prefix_follows_protocol_version() -> None:

@@ -8,7 +8,7 @@ import sys
 CODE = """
 import sys
 import geact_proto
-from geact_proto import codec, constants, embodiments, errors, keys, schemas
+from geact_proto import codec, constants, embodiments, errors, keys, schemas, zconfig
 heavy = sorted(m for m in ("torch", "transformers", "diffusers", "zenoh", "fastapi") if m in sys.modules)
 assert not heavy, heavy
 """

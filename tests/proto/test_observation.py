@@ -119,7 +119,8 @@ def test_non_numeric_state(bad: Any, received: str) -> None:
 
 
 @pytest.mark.parametrize("text, received", [("", "''"), ("   \n", "'   \\n'"), (None, "None"),
-                                            ("x" * (MAX_INSTRUCTION_CHARS + 1), f"{MAX_INSTRUCTION_CHARS + 1} characters")])
+                                            ("x" * (MAX_INSTRUCTION_CHARS + 1),
+                                             f"{MAX_INSTRUCTION_CHARS + 1} characters")])
 def test_bad_instruction(text: Any, received: str) -> None:
     err = failure(instruction=text)
     assert err.field == "instruction"

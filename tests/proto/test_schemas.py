@@ -9,10 +9,27 @@ import numpy as np
 import pytest
 
 import geact_proto as gp
-from geact_proto import (DENSE_ACTIONS, PREDICTED_FRAMES, SPARSE_ACTIONS, ActionChunk, DecodeRequest,
-                         DecodeResult, EncodeRequest, EncodeResult, GroundingRequest, GroundingResult,
-                         IdmRequest, IdmResult, Metadata, Observation, PlanRequest, PlanResult,
-                         ValidationFailure, WireModel, get_embodiment)
+from geact_proto import (
+    DENSE_ACTIONS,
+    PREDICTED_FRAMES,
+    SPARSE_ACTIONS,
+    ActionChunk,
+    DecodeRequest,
+    DecodeResult,
+    EncodeRequest,
+    EncodeResult,
+    GroundingRequest,
+    GroundingResult,
+    IdmRequest,
+    IdmResult,
+    Metadata,
+    Observation,
+    PlanRequest,
+    PlanResult,
+    ValidationFailure,
+    WireModel,
+    get_embodiment,
+)
 
 from tests.proto.conftest import image, observation_kwargs
 

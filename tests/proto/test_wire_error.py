@@ -6,8 +6,20 @@ import numpy as np
 import pytest
 
 import geact_proto as gp
-from geact_proto import (CodecError, ErrorCode, PlanResult, ProtocolError, StageTimeout, StageUnavailable,
-                         ValidationFailure, WireError, error_packb, is_error_reply, raise_if_error, unpackb)
+from geact_proto import (
+    CodecError,
+    ErrorCode,
+    PlanResult,
+    ProtocolError,
+    StageTimeout,
+    StageUnavailable,
+    ValidationFailure,
+    WireError,
+    error_packb,
+    is_error_reply,
+    raise_if_error,
+    unpackb,
+)
 
 
 def test_validation_failure_round_trips_with_fields() -> None:

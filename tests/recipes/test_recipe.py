@@ -22,7 +22,7 @@ from robot_client.seeds import RECORD_SEED_BASE
 
 
 def _recipe(out: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "geact_server.cli", "recipe", "debug", "--out", str(out), *extra],
+    return subprocess.Popen([sys.executable, "-m", "geact_cli", "recipe", "debug", "--out", str(out), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")))
 
@@ -72,9 +72,9 @@ def test_exported_checkpoint_is_half_precision_and_serves(finished):
     assert {v.dtype for k, v in idm.items() if v.is_floating_point()} == {torch.float16}
     coae = load_file(str(ck / "coae.safetensors"))
     assert coae["latent_mean"].dtype == torch.float32  # statistics keep their precision
-    from geact_server.checkpoint import load_policy
+    from geact_server.policy import Policy
 
-    policy = load_policy(ck, components=("coae", "svp", "idm"))
+    policy = Policy.from_checkpoint(ck, components=("coae", "svp", "idm"))
     assert all(p.dtype == torch.float32 and not p.is_meta for p in policy.parameters())
     card = (ck / "MODEL_CARD.md").read_text()
     assert "geact recipe debug" in card and "success rate" in card and "1000000" in card

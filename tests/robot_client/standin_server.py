@@ -21,7 +21,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 
-from geact_proto import (ActionChunk, Metadata, StageUnavailable, ValidationFailure, WireError, packb, unpackb)
+from geact_proto import ActionChunk, Metadata, StageUnavailable, ValidationFailure, WireError, packb, unpackb
 
 MSGPACK = "application/msgpack"
 

@@ -14,6 +14,7 @@ import typer
 from typer.testing import CliRunner
 
 from geact_proto.client import HttpPolicyClient
+
 from robot_client.cli import app
 from robot_client.control.loop import LoopConfig
 from robot_client.eval.progress import EvalProgress

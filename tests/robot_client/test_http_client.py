@@ -7,8 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from geact_proto import (ActionChunk, Observation, ProtocolError, StageTimeout, StageUnavailable,
-                         ValidationFailure)
+from geact_proto import ActionChunk, Observation, ProtocolError, StageTimeout, StageUnavailable, ValidationFailure
 from geact_proto.client import HttpPolicyClient, ServerUnreachable
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from geact_proto import ActionChunk, ValidationFailure
+
 from robot_client.control.loop import LoopConfig, SimLoop, check_chunk
 from robot_client.sim.env import SimEnv
 from robot_client.sim.robot import HOME

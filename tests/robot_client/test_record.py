@@ -6,6 +6,7 @@ import numpy as np
 from typer.testing import CliRunner
 
 from geact_proto.dataset import LeRobotReader
+
 from robot_client.cli import app
 
 

@@ -9,6 +9,8 @@ import av
 import numpy as np
 from typer.testing import CliRunner
 
+from geact_proto.client import HttpPolicyClient
+
 from robot_client.cli import app
 from robot_client.control.loop import LoopConfig, SimLoop
 from robot_client.control.policy import RemotePolicy
@@ -16,7 +18,6 @@ from robot_client.control.run import RunConfig, run
 from robot_client.sim.env import SimEnv
 from robot_client.sim.robot import HOME
 from robot_client.tasks import get_task
-from geact_proto.client import HttpPolicyClient
 
 
 def _loop(url: str, cfg: LoopConfig = LoopConfig(), steps: int = 70, retries: int = 0):

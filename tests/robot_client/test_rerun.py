@@ -12,6 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from geact_proto import ActionChunk
+
 from robot_client.cli import app
 from robot_client.control.loop import LoopConfig, SimLoop
 from robot_client.sim.env import VIEWS, SimEnv

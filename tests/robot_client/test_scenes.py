@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from geact_proto import IMAGE_SIZE, get_embodiment
+
 from robot_client.sim.env import VIEWS, SimEnv
 from robot_client.sim.robot import HOME
 from robot_client.sim.scene import CONTROL_DT, SUBSTEPS

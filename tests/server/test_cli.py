@@ -4,7 +4,7 @@ import json
 
 from typer.testing import CliRunner
 
-from geact_server.cli import app
+from geact_cli import app
 
 runner = CliRunner()
 

@@ -290,8 +290,16 @@ def test_pool_teacher_to_grid_is_an_area_mean():
 
 def _tiny_hf_models():
     from transformers import (
-        DINOv3ViTConfig, DINOv3ViTModel, Dinov2Config, Dinov2Model, Dinov2WithRegistersConfig,
-        Dinov2WithRegistersModel, Siglip2VisionConfig, Siglip2VisionModel, VJEPA2Config, VJEPA2Model,
+        Dinov2Config,
+        Dinov2Model,
+        Dinov2WithRegistersConfig,
+        Dinov2WithRegistersModel,
+        DINOv3ViTConfig,
+        DINOv3ViTModel,
+        Siglip2VisionConfig,
+        Siglip2VisionModel,
+        VJEPA2Config,
+        VJEPA2Model,
     )
 
     tiny = dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64, patch_size=32)

@@ -10,8 +10,17 @@ import torch
 from geact_proto import get_embodiment
 from geact_proto.dataset import DatasetError, Episode, LeRobotWriter, Segment
 
-from geact_server.data import (LatentCache, NoUsableSamples, ResumableSampler, SampleConfig, TrainingData,
-                               clip_end, compute_norm_stats, open_sources, sample_indices)
+from geact_server.data import (
+    LatentCache,
+    NoUsableSamples,
+    ResumableSampler,
+    SampleConfig,
+    TrainingData,
+    clip_end,
+    compute_norm_stats,
+    open_sources,
+    sample_indices,
+)
 from geact_server.data.dataset import resize_frames
 from geact_server.data.stats import ACTION_STD_FLOOR, CONSTANT_ACTION_STD, STATE_STD_FLOOR
 from geact_server.presets import get_preset

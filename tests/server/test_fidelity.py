@@ -14,12 +14,18 @@ from diffusers import AutoencoderDC
 
 from geact_server.models.coae import COAE_PRESETS, PAPER_TEACHERS, CoAE, CoAEConfig, TeacherSpec
 from geact_server.models.coae_transfer import LATENT_DEPENDENT_KEYS, expand_latent_channels, new_latent_channels_mask
-from geact_server.models.teachers import (FrozenTeacher, HFVisionTeacher, QwenVisionTeacher, TeacherShapeError,
-                                          fit_align_heads, load_teacher)
+from geact_server.models.teachers import (
+    FrozenTeacher,
+    HFVisionTeacher,
+    QwenVisionTeacher,
+    TeacherShapeError,
+    fit_align_heads,
+    load_teacher,
+)
 from geact_server.models.tiny_qwen import build_tiny_qwen35, tiny_qwen35
 from geact_server.models.vlm_configs import VLM_PRESETS
-from geact_server.objectives.kaso import KasoConfig, kaso_step, score_candidates
 from geact_server.objectives.action_flow import action_fm_loss
+from geact_server.objectives.kaso import KasoConfig, kaso_step, score_candidates
 from geact_server.sampling import one_step
 from geact_server.training import TrainConfig, Trainer
 from geact_server.training.optim import GRAD_CLIP, lr_at
@@ -256,9 +262,9 @@ def test_coae_training_starts_from_dcae_with_the_vlm_teacher(tmp_path, capsys):
     assert len(steps) == 2 and all(r["align_siglip2"] == r["align_siglip2"] for r in steps)   # finite, present
     assert not torch.equal(tr.policy.coae.ae.encoder.conv_out.weight.detach().cpu(),
                            expected["encoder.conv_out.weight"])                               # it trained
-    from geact_server.checkpoint import load_policy
+    from geact_server.policy import Policy
 
-    pol = load_policy(path, components=("coae",))
+    pol = Policy.from_checkpoint(path, components=("coae",))
     assert pol.coae.align_heads["siglip2"].fc2.out_features == 64
 
 

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from geact_proto import ActionChunk, Observation, ValidationFailure, get_embodiment
+
 from geact_server.bench import synthetic_observation
 from geact_server.checkpoint import CheckpointError
 from geact_server.policy import Policy
@@ -129,3 +130,31 @@ def test_corrupt_checkpoint_is_rejected(policy, tmp_path):
         Policy.from_checkpoint(d)
     with pytest.raises(CheckpointError, match="manifest"):
         Policy.from_checkpoint(tmp_path)
+
+
+def test_a_training_run_folder_loads_its_latest_checkpoint_and_says_so(policy, tmp_path, capsys):
+    """`geact train --out RUN` writes RUN/checkpoints/step-N and RUN/latest.json; RUN names its latest
+    checkpoint wherever a checkpoint is taken (Policy.from_checkpoint, --init, serve/worker --checkpoint)."""
+    from services.cli import _source
+
+    run = tmp_path / "run"
+    policy.save(run / "checkpoints" / "step-0000001")
+    policy.norm["aloha"].action_std[:14] = 3.0  # the later step differs
+    try:
+        latest = policy.save(run / "checkpoints" / "step-0000002")
+    finally:
+        policy.norm["aloha"].action_std[:14] = 1.0
+    (run / "latest.json").write_text(json.dumps({"step": 2, "path": "checkpoints/step-0000002"}))
+    capsys.readouterr()
+
+    loaded = Policy.from_checkpoint(run, components=("svp",))
+    assert torch.equal(loaded.norm["aloha"].action_std[:14], torch.full((14,), 3.0))
+    err = capsys.readouterr().err
+    assert f"{run} is a training run: using its latest checkpoint {latest} (step 2)" in err, err
+
+    assert _source(None, run) == (None, str(latest))  # geact serve / geact worker --checkpoint RUN
+    assert str(latest) in capsys.readouterr().err
+    Policy.from_checkpoint(latest, components=("svp",))  # a checkpoint itself: taken as it is, silently
+    assert capsys.readouterr().err == ""
+    with pytest.raises(CheckpointError, match="no manifest.json.*no latest.json"):
+        Policy.from_checkpoint(run / "checkpoints")

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import typer
 
-from geact_server.checkpoint import SHIPPED_NAME, save_policy, shipped_checkpoint
+from geact_server.checkpoint import SHIPPED_NAME, shipped_checkpoint
 
 
 def test_import_geact_server_is_light_and_policy_is_lazy():
@@ -26,9 +26,9 @@ def test_shipped_checkpoint_prefers_sim_then_newest(tmp_path):
 
     assert shipped_checkpoint(tmp_path) is None
     policy = Policy.from_preset("debug", components=("coae", "svp", "idm"))
-    save_policy(policy, tmp_path / "other")
+    policy.save(tmp_path / "other")
     assert shipped_checkpoint(tmp_path) == tmp_path / "other"
-    save_policy(policy, tmp_path / SHIPPED_NAME)
+    policy.save(tmp_path / SHIPPED_NAME)
     assert shipped_checkpoint(tmp_path) == tmp_path / SHIPPED_NAME
 
 

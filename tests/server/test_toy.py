@@ -24,7 +24,6 @@ from geact_server.toy.evaluate import (
 from geact_server.toy.nets import euler_generate, euler_generate_reference
 from geact_server.toy.train import initial_models, lr_at, rho_at, step0_outputs, train_arm
 
-
 # ----------------------------------------------------------------------------- data
 
 def test_data_process():

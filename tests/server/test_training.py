@@ -74,11 +74,11 @@ def test_resume_gives_same_next_step_loss(ds, cache, tmp_path, stage):
 
 
 def test_checkpoint_carries_norm_and_latent_stats(ds, tmp_path):
-    from geact_server.checkpoint import load_policy
+    from geact_server.policy import Policy
 
     tr = Trainer(_cfg(ds, tmp_path / "c", "coae", steps=1, batch=1))
     path = tr.run()
-    pol = load_policy(path, components=("coae", "svp", "idm"))
+    pol = Policy.from_checkpoint(path, components=("coae", "svp", "idm"))
     assert not torch.equal(pol.norm["aloha"].action_std, torch.ones(32))
     assert not torch.equal(pol.coae.latent_std, torch.ones_like(pol.coae.latent_std))
 

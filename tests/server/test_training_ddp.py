@@ -43,7 +43,8 @@ def _grads(stage: str, ds: str, out: str, batch: int):
                              keep_decoded=1))
     tr.compute_grads(tr.next_batch())
     params = [p for ps in tr.param_groups.values() for p in ps]
-    return {str(i): (p.grad if p.grad is not None else torch.zeros_like(p)).detach().clone() for i, p in enumerate(params)}
+    return {str(i): (p.grad if p.grad is not None else torch.zeros_like(p)).detach().clone()
+            for i, p in enumerate(params)}
 
 
 def _worker(rank: int, world: int, port: int, stage: str, ds: str, out: str):

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from geact_proto.errors import ValidationFailure
+
 from geact_server.models import tiny_qwen
 from geact_server.models.vlm import (
     PAPER_VLM_PARAMS,

@@ -52,8 +52,9 @@ def test_record_keeps_references_and_encodes_lazily():
     jpg = store.image("r1", e.seq, "view", "top")
     assert jpg[:3] == b"\xff\xd8\xff" and store.image("r1", e.seq, "view", "top") is jpg  # cached
     thumb = store.image("r1", e.seq, "future", "left_wrist", 5)
-    from PIL import Image
     import io
+
+    from PIL import Image
     assert Image.open(io.BytesIO(thumb)).size == (192, 128)
     assert store.image("r1", e.seq + 1, "view", "top") is None  # a stale or future seq
     assert store.image("r1", e.seq, "future", "top", 6) is None and store.image("r1", e.seq, "view", "front") is None

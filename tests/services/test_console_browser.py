@@ -102,7 +102,8 @@ return {seq: Number(s.dataset.seq), views: imgs.length, views_loaded: imgs.filte
         view_width: imgs.map(i => i.naturalWidth), future: fut.length, future_loaded: fut.filter(ok).length,
         srcs: imgs.map(i => i.getAttribute('src')),
         joints: s.querySelectorAll('svg.joint').length,
-        lines: [...s.querySelectorAll('svg.joint polyline.exec')].filter(p => p.getAttribute('points').split(' ').length >= 2).length,
+        lines: [...s.querySelectorAll('svg.joint polyline.exec')]
+            .filter(p => p.getAttribute('points').split(' ').length >= 2).length,
         exec_n: s.querySelector('.plot-caption').textContent,
         timing: [...s.querySelectorAll('.timing tbody tr')].map(r => r.dataset.stage),
         total_ms: s.querySelector('.timing tr.total td.num').textContent};
@@ -111,16 +112,19 @@ return {seq: Number(s.dataset.seq), views: imgs.length, views_loaded: imgs.filte
 
 CONTRAST = """
 const rgb = (s) => s.match(/[0-9.]+/g).slice(0, 3).map(Number);
-const lum = (c) => { const [r, g, b] = c.map(v => { v /= 255; return v <= 0.03928 ? v / 12.92 : ((v + 0.055) / 1.055) ** 2.4; });
+const lum = (c) => { const [r, g, b] = c.map(v => {
+                       v /= 255; return v <= 0.03928 ? v / 12.92 : ((v + 0.055) / 1.055) ** 2.4; });
                      return 0.2126 * r + 0.7152 * g + 0.0722 * b; };
-const ratio = (a, b) => { const [x, y] = [lum(rgb(a)), lum(rgb(b))].sort((p, q) => q - p); return (x + 0.05) / (y + 0.05); };
+const ratio = (a, b) => { const [x, y] = [lum(rgb(a)), lum(rgb(b))].sort((p, q) => q - p);
+                          return (x + 0.05) / (y + 0.05); };
 const css = (el, prop) => getComputedStyle(el)[prop];
 const svg = document.querySelector('svg.joint');
 const bg = css(svg, 'backgroundColor');
 const track = css(document.querySelector('.track'), 'backgroundColor');
 const seg = (cls) => css(document.querySelector(cls), 'backgroundColor');
 return {svg_text: [...document.querySelectorAll('svg.joint text')].map(t => ratio(css(t, 'fill'), bg)),
-        graphics: {executed: ratio(css(svg.querySelector('.exec'), 'stroke'), css(svg.querySelector('.exec-bg'), 'fill')),
+        graphics: {executed: ratio(css(svg.querySelector('.exec'), 'stroke'),
+                                   css(svg.querySelector('.exec-bg'), 'fill')),
                    planned: ratio(css(svg.querySelector('.plan'), 'stroke'), bg),
                    compute: ratio(seg('.seg-compute'), track), queue: ratio(seg('.seg-queue'), track),
                    hop: ratio(seg('.seg-hop'), track)}};
@@ -202,7 +206,8 @@ def test_console_accessibility(stack, browser):
     wait_for(lambda: _loaded(_robot(browser)), 60, "the robot panel")
     missing = js(browser, """
         return [...document.querySelectorAll('img')].filter(i => !(i.getAttribute('alt') || '').trim()).length
-             + [...document.querySelectorAll('[role=img]')].filter(e => !(e.getAttribute('aria-label') || '').trim()).length
+             + [...document.querySelectorAll('[role=img]')]
+                 .filter(e => !(e.getAttribute('aria-label') || '').trim()).length
              + [...document.querySelectorAll('table')].filter(t => !t.querySelector('caption')).length;""")
     assert missing == 0
     assert js(browser, "return document.documentElement.lang") == "en"
@@ -257,5 +262,6 @@ def test_sigterm_with_a_console_open(stack, browser):
     elapsed = time.monotonic() - t0
     log = stack["log"].read_text()
     # The stream ended with the signal: uvicorn never waited on it (it says so when it does).
-    assert "Waiting for connections to close" not in log and "timeout graceful shutdown exceeded" not in log, log[-2000:]
+    assert "Waiting for connections to close" not in log, log[-2000:]
+    assert "timeout graceful shutdown exceeded" not in log, log[-2000:]
     assert elapsed < 30, elapsed

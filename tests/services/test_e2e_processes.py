@@ -19,7 +19,7 @@ import zenoh
 from geact_proto import ActionChunk, Observation, action_key, observation_key, packb
 
 from services.zconfig import ZenohSettings, open_session
-from tests.services.helpers import endpoint, frame, free_port, kill_group, json_body, msgpack_doc, wait_for
+from tests.services.helpers import endpoint, frame, free_port, json_body, kill_group, msgpack_doc, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 STAGE_TIMEOUT = 3.0
@@ -64,7 +64,8 @@ def test_serve_end_to_end(tmp_path):
         r = httpx.post(f"{url}/act", json=json_body(robot_id="e2e"), timeout=30)
         assert r.status_code == 200, r.text
         chunk = ActionChunk.from_json_dict(r.json()).validate_for("aloha")
-        assert chunk.actions.shape == (52, 14) and {"grounding", "encode", "plan", "idm", "total"} <= set(chunk.timing_ms)
+        assert chunk.actions.shape == (52, 14)
+        assert {"grounding", "encode", "plan", "idm", "total"} <= set(chunk.timing_ms)
         r = httpx.post(f"{url}/act", content=packb(msgpack_doc()), headers=MSGPACK, timeout=30)
         assert ActionChunk.unpackb(r.content).actions.shape == (52, 14)
         assert httpx.get(f"{url}/metadata").json()["model"] == "geact-debug"

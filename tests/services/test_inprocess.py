@@ -166,6 +166,7 @@ def test_health_and_graceful_stop_finishes_in_flight(stack):
     import msgpack
 
     from geact_proto import EncodeRequest, EncodeResult
+
     from services.zrpc import health_key, query, replica_key
 
     cm = open_session(ZenohSettings(connect=(stack.ep,)))

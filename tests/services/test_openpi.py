@@ -30,6 +30,7 @@ from websockets.exceptions import InvalidStatus  # noqa: E402
 from websockets.sync.client import connect  # noqa: E402
 
 from geact_proto import ActionChunk, Observation  # noqa: E402
+
 from services.batching import BatchSettings  # noqa: E402
 from services.gateway import GatewaySettings, StageTimeouts, create_app  # noqa: E402
 from services.gateway.openpi import OpenpiSettings  # noqa: E402

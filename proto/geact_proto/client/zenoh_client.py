@@ -7,7 +7,6 @@ docs/design.md section 3); use the client as a context manager or call close().
 
 from __future__ import annotations
 
-import json
 import time
 from typing import Optional
 
@@ -16,6 +15,7 @@ from geact_proto.errors import StageTimeout, ValidationFailure
 from geact_proto.keys import action_key, check_robot_id, observation_key
 from geact_proto.schemas import ActionChunk, Observation
 from geact_proto.schemas._base import raise_if_error
+from geact_proto.zconfig import explicit_endpoints, zenoh_config
 
 # Subscriptions propagate to the gateway asynchronously; an observation put before the gateway
 # knows our subscriber would get its reply published to nobody.
@@ -35,14 +35,8 @@ class ZenohPolicyClient:
             raise ValidationFailure("mode", "peer or client", mode)
         self.robot_id = check_robot_id(robot_id)
         self.endpoint, self.timeout = endpoint, timeout
-        cfg = zenoh.Config()
-        cfg.insert_json5("mode", json.dumps(mode))
-        cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        cfg.insert_json5("listen/endpoints", "[]")
         # explicit endpoints only: no multicast (absent in Docker and many labs), no gossip
-        cfg.insert_json5("scouting/multicast/enabled", "false")
-        cfg.insert_json5("scouting/gossip/enabled", "false")
-        self._session = zenoh.open(cfg)
+        self._session = zenoh.open(zenoh_config(explicit_endpoints(mode, connect=(endpoint,))))
         self._sub = self._session.declare_subscriber(action_key(self.robot_id), zenoh.handlers.FifoChannel(64))
         time.sleep(SUBSCRIBE_SETTLE_S)
 

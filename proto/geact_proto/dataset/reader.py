@@ -16,8 +16,15 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from geact_proto.dataset.episode import (ACTION_KEY, CODEBASE_VERSION, IMAGE_PREFIX, STATE_KEY, DatasetError,
-                                         Episode, Segment)
+from geact_proto.dataset.episode import (
+    ACTION_KEY,
+    CODEBASE_VERSION,
+    IMAGE_PREFIX,
+    STATE_KEY,
+    DatasetError,
+    Episode,
+    Segment,
+)
 
 REQUIRED_COLUMNS = ("timestamp", "frame_index", "episode_index", "index")
 EPISODE_COLUMNS = ("episode_index", "length", "dataset_from_index", "dataset_to_index")

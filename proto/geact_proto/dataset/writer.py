@@ -21,8 +21,16 @@ from typing import Optional
 
 import numpy as np
 
-from geact_proto.dataset.episode import (ACTION_KEY, CODEBASE_VERSION, DATA_PATH, EPISODES_PATH, IMAGE_PREFIX,
-                                         STATE_KEY, VIDEO_PATH, Episode)
+from geact_proto.dataset.episode import (
+    ACTION_KEY,
+    CODEBASE_VERSION,
+    DATA_PATH,
+    EPISODES_PATH,
+    IMAGE_PREFIX,
+    STATE_KEY,
+    VIDEO_PATH,
+    Episode,
+)
 
 CHUNKS_SIZE = 1000  # files per chunk-XXX folder (lerobot's DEFAULT_CHUNK_SIZE)
 DATA_FILE_SIZE_MB = 100  # lerobot's DEFAULT_DATA_FILE_SIZE_IN_MB

@@ -4,9 +4,20 @@ from geact_proto.schemas._base import WireModel, WirePart, is_error_reply, new_r
 from geact_proto.schemas.action import ActionChunk
 from geact_proto.schemas.metadata import ChunkInfo, EmbodimentInfo, Metadata
 from geact_proto.schemas.observation import Observation
-from geact_proto.schemas.stages import (DecodeRequest, DecodeResult, EncodeRequest, EncodeResult,
-                                        GroundingRequest, GroundingResult, IdmRequest, IdmResult,
-                                        PlanRequest, PlanResult, StageRequest, StageResult)
+from geact_proto.schemas.stages import (
+    DecodeRequest,
+    DecodeResult,
+    EncodeRequest,
+    EncodeResult,
+    GroundingRequest,
+    GroundingResult,
+    IdmRequest,
+    IdmResult,
+    PlanRequest,
+    PlanResult,
+    StageRequest,
+    StageResult,
+)
 from geact_proto.schemas.wire_error import WireError, error_packb
 
 __all__ = [

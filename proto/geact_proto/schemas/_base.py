@@ -18,8 +18,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from geact_proto import codec
-from geact_proto.errors import (ErrorCode, ErrorEnvelope, ProtocolError, ValidationFailure,
-                                error_from_envelope)
+from geact_proto.errors import ErrorCode, ErrorEnvelope, ProtocolError, ValidationFailure, error_from_envelope
 from geact_proto.keys import check_key_chunk
 from geact_proto.schemas._arrays import describe
 

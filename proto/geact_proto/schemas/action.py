@@ -78,7 +78,8 @@ class ActionChunk(WireModel):
     def _frames(cls, v: Any) -> Optional[dict[str, list[Frame]]]:
         if v is None:
             return None
-        if not isinstance(v, dict) or not all(isinstance(k, str) and isinstance(x, (list, tuple)) for k, x in v.items()):
+        if not isinstance(v, dict) or not all(isinstance(k, str) and isinstance(x, (list, tuple))
+                                              for k, x in v.items()):
             raise ValidationFailure("future_frames", "a map of view name to a list of frames", describe(v))
         return {view: [f if isinstance(f, (str, bytes)) else
                        require_array(f, f"future_frames.{view}[{i}]", kind="uint8", pattern=("H", "W", 3))

@@ -23,8 +23,14 @@ from geact_proto.embodiments import Embodiment, get_embodiment
 from geact_proto.errors import ValidationFailure
 from geact_proto.schemas._arrays import describe, match_shape, require_array
 from geact_proto.schemas._base import WireModel, check_request_id, new_request_id
-from geact_proto.schemas._fields import (check_instruction, check_seed, check_state_dof, check_timings,
-                                         coerce_actions, coerce_state)
+from geact_proto.schemas._fields import (
+    check_instruction,
+    check_seed,
+    check_state_dof,
+    check_timings,
+    coerce_actions,
+    coerce_state,
+)
 
 LATENT = ("V", 1, "N", "C")
 FUTURE = ("V", PREDICTED_FRAMES, "N", "C")
@@ -232,6 +238,7 @@ class IdmResult(StageResult):
     def _same_dof(self) -> "IdmResult":
         dof = self.actions.shape[1]
         if self.sparse_actions.shape[1] != dof:
-            raise ValidationFailure("sparse_actions", f"float array of shape ({SPARSE_ACTIONS}, {dof}) (dof of actions)",
+            raise ValidationFailure("sparse_actions",
+                                    f"float array of shape ({SPARSE_ACTIONS}, {dof}) (dof of actions)",
                                     describe(self.sparse_actions))
         return self
