@@ -25,9 +25,9 @@ import torch
 
 from geact_proto import get_embodiment
 
-from geact_server.checkpoint import load_policy
 from geact_server.data import TrainingData, collate, open_sources
 from geact_server.objectives.action_flow import sample_actions
+from geact_server.policy import Policy
 from geact_server.training.stages import encode_clip
 
 
@@ -40,7 +40,7 @@ def _gripper_dims(embodiment: str) -> list[int]:
 def proxies(checkpoint: str, data: list[str], every: int = 15, batch: int = 4, seed: int = 0,
             noise_scale: float = 1.0) -> dict:
     """`noise_scale` multiplies the IDM's starting noise (1: the served sampler; 0: its noise-free path)."""
-    policy = load_policy(checkpoint)
+    policy = Policy.from_checkpoint(checkpoint)
     policy.eval()
     sources = open_sources(data)
     emb = sources[0].embodiment
