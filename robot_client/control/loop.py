@@ -7,9 +7,11 @@ switches as soon as it lands, blending the overlap linearly over `blend_n` steps
 commanded joints never jump (LeRobot async inference does the same, minus pickle). A reply's
 row 0 is due at the step its observation was taken, so the rows already overtaken are skipped.
 
-Robustness: a server that is down or slow costs retries inside the client, then the arm holds its
-last commanded position for `hold_steps` and the loop asks again, up to `max_failures` in a row;
-a chunk that fails validation (ActionChunk.validate_for, non-finite values) is never applied.
+Robustness: this loop is the retry layer for a slow or failing server (the HTTP client retries
+only connection establishment, docs/serving.md "Retries and timeouts"): after a failed call the
+arm holds its last commanded position for `hold_steps` and the loop asks again with a fresh
+observation, up to `max_failures` in a row; a chunk that fails validation
+(ActionChunk.validate_for, non-finite values) is never applied.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""geact_proto's HttpPolicyClient against the stand-in server process: typed errors, retries."""
+"""geact_proto's HttpPolicyClient against the stand-in server process: typed errors, which failures
+are retried (connection establishment only) and which are not (a slow server)."""
 
 from __future__ import annotations
 
@@ -47,20 +48,34 @@ def test_malformed_reply_is_a_validation_failure(standin):
             c.act(_obs())
 
 
-def test_server_down_retries_then_says_so(dead_url):
-    c = HttpPolicyClient(dead_url, timeout=1, retries=2, backoff_s=0.05)
+def test_server_down_retries_the_connection_then_says_so(dead_url):
+    c = HttpPolicyClient(dead_url, timeout=1, retries=2)
     t = time.perf_counter()
-    with pytest.raises(ServerUnreachable, match=r"is the gateway running") as ei:
+    with pytest.raises(ServerUnreachable, match=r"3 connection attempt\(s\).*is the gateway running") as ei:
         c.act(_obs())
-    assert time.perf_counter() - t >= 0.05 + 0.1  # two backoffs happened
+    # httpx's transport sleeps 0 s then 0.5 s between the three refused attempts.
+    assert 0.5 <= time.perf_counter() - t < 3.0
     assert dead_url in str(ei.value) and isinstance(ei.value, ProtocolError)
+    assert ei.value.envelope.code == StageUnavailable.code
 
 
-def test_slow_server_times_out(standin):
-    with HttpPolicyClient(standin("slow", delay=2.0), timeout=0.3, retries=0) as c:
-        with pytest.raises(ServerUnreachable, match="timed out") as ei:
+def test_slow_server_times_out_once_not_retried(standin):
+    """A server that accepted the request and is slow costs one timeout, never (retries + 1):
+    the control loop, not the client, decides to ask again (with a fresh observation)."""
+    with HttpPolicyClient(standin("slow", delay=3.0), timeout=0.5, retries=3) as c:
+        t = time.perf_counter()
+        with pytest.raises(ServerUnreachable, match="timed out.*not retried") as ei:
             c.act(_obs())
+        assert time.perf_counter() - t < 1.5  # 4 x 0.5 s (+ backoff) if read timeouts were retried
         assert ei.value.envelope.code == StageTimeout.code
+
+
+def test_client_arguments_are_checked():
+    for kw, field in ((dict(timeout=0), "timeout"), (dict(retries=-1), "retries"), (dict(retries=True), "retries"),
+                      (dict(connect_timeout=0), "connect_timeout")):
+        with pytest.raises(ValidationFailure) as ei:
+            HttpPolicyClient("http://127.0.0.1:1", **kw)
+        assert ei.value.field == field
 
 
 def test_geact_proto_does_not_import_httpx():

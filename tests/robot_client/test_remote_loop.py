@@ -22,7 +22,7 @@ from geact_proto.client import HttpPolicyClient
 def _loop(url: str, cfg: LoopConfig = LoopConfig(), steps: int = 70, retries: int = 0):
     ep = get_task("pick-red-cube-left").episode(0)
     env = SimEnv(ep.scene)
-    client = HttpPolicyClient(url, timeout=2, retries=retries, backoff_s=0.05, robot_id="sim")
+    client = HttpPolicyClient(url, timeout=2, retries=retries, robot_id="sim")
     loop = SimLoop(env, RemotePolicy(client), lambda _: ep.goal, cfg)
     try:
         res = loop.run(ep, max_steps=steps)

@@ -2,15 +2,21 @@
 
 The simulator (robot_client) and a real robot use this very class, so its failure behaviour is
 part of the contract: a reply with an error envelope raises that hop's typed ProtocolError (with the
-gateway's message verbatim); a server that cannot be reached is retried with exponential backoff and
-then raises ServerUnreachable naming the URL; a reply that is not a valid ActionChunk raises a
-ValidationFailure. Nothing here ever returns a half-parsed chunk.
+gateway's message verbatim); a reply that is not a valid ActionChunk raises a ValidationFailure.
+Nothing here ever returns a half-parsed chunk.
+
+Retries (docs/serving.md, "Retries and timeouts"): only connection establishment is retried, by
+httpx's transport (`retries`, backoff 0 s, 0.5 s, 1 s, ...; each attempt bounded by
+`connect_timeout`), because a request that never left the robot is safe to send again and costs
+nothing. A server that accepted the request and is slow, or dropped it mid-way, is NOT retried:
+after `timeout` the call raises ServerUnreachable at once and the control loop, which holds position
+and asks again with a fresh observation, decides what happens next. Retrying here would re-send a
+stale observation and keep the robot blind for (retries + 1) x timeout (41 s with the old defaults).
 """
 
 from __future__ import annotations
 
 import io
-import time
 from typing import Any, Optional
 
 import numpy as np
@@ -24,27 +30,40 @@ MSGPACK = "application/msgpack"
 
 
 class ServerUnreachable(StageUnavailable):
-    """No HTTP answer at all (refused, DNS, timeout) after every retry."""
+    """No HTTP answer: refused or unreachable after every connection attempt, or no reply within
+    the timeout (not retried)."""
 
 
 class HttpPolicyClient:
+    """`timeout`: seconds for a reply once connected (read/write). `retries`: extra connection
+    attempts when the server refuses or cannot be reached, each bounded by `connect_timeout`
+    (capped at `timeout`), with sleeps of 0, 0.5, 1, 2... s between them. With the defaults the
+    robot hears of a refused port after ~1.5 s, of an unreachable host after ~5.5 s
+    (4 x 1 s + 1.5 s), and of a stalled gateway after `timeout` (10 s), once."""
+
     def __init__(self, base_url: str, timeout: float = 10.0, token: Optional[str] = None, *,
-                 retries: int = 3, backoff_s: float = 0.2, robot_id: Optional[str] = None):
+                 retries: int = 3, connect_timeout: float = 1.0, robot_id: Optional[str] = None):
         try:
             import httpx
         except ImportError as exc:  # the `client` extra
             raise ImportError("HttpPolicyClient needs httpx: pip install 'geact-proto[client]'") from exc
-        if timeout <= 0:
+        if not timeout > 0:
             raise ValidationFailure("timeout", "seconds > 0", timeout)
-        if retries < 0:
+        if not connect_timeout > 0:
+            raise ValidationFailure("connect_timeout", "seconds > 0", connect_timeout)
+        if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
             raise ValidationFailure("retries", "an integer >= 0", retries)
         self.base_url = base_url.rstrip("/")
-        self.timeout, self.retries, self.backoff_s, self.robot_id = timeout, retries, backoff_s, robot_id
+        self.timeout, self.retries, self.robot_id = timeout, retries, robot_id
+        self.connect_timeout = min(connect_timeout, timeout)
         headers = {"Accept": MSGPACK}
         if token:
             headers["Authorization"] = f"Bearer {token}"
         self._httpx = httpx
-        self._client = httpx.Client(base_url=self.base_url, timeout=timeout, headers=headers)
+        # The one retry layer of this hop: httpcore retries ConnectError/ConnectTimeout only.
+        self._client = httpx.Client(base_url=self.base_url, headers=headers,
+                                    timeout=httpx.Timeout(timeout, connect=self.connect_timeout),
+                                    transport=httpx.HTTPTransport(retries=retries))
 
     # ------------------------------------------------------------------ API
     def act(self, observation: Observation, *, return_future: bool = False) -> ActionChunk:
@@ -81,21 +100,23 @@ class HttpPolicyClient:
     # ------------------------------------------------------------------ internals
     def _request(self, method: str, path: str, **kw: Any):
         httpx = self._httpx
-        last: Exception | None = None
-        for attempt in range(self.retries + 1):
-            try:
-                return self._client.request(method, path, **kw)
-            except (httpx.ConnectError, httpx.ConnectTimeout, httpx.ReadTimeout, httpx.WriteTimeout,
-                    httpx.PoolTimeout, httpx.RemoteProtocolError, httpx.ReadError) as exc:
-                # Only transport failures are retried: an error *reply* is an answer, not a glitch.
-                last = exc
-                if attempt < self.retries:
-                    time.sleep(self.backoff_s * (2 ** attempt))
-        kind = "timed out" if isinstance(last, httpx.TimeoutException) else "refused or unreachable"
-        raise ServerUnreachable(
-            f"GE-Act server at {self.base_url} {kind} ({type(last).__name__}: {last}) after "
-            f"{self.retries + 1} attempt(s) with {self.timeout:g} s timeout; is the gateway running?",
-            stage="gateway", code=ErrorCode.TIMEOUT if kind == "timed out" else ErrorCode.UNAVAILABLE)
+        try:
+            return self._client.request(method, path, **kw)
+        except (httpx.ConnectError, httpx.ConnectTimeout) as exc:
+            # The transport already made retries + 1 attempts.
+            raise ServerUnreachable(
+                f"GE-Act server at {self.base_url} refused or unreachable ({type(exc).__name__}: {exc}) after "
+                f"{self.retries + 1} connection attempt(s) of at most {self.connect_timeout:g} s; is the gateway "
+                f"running?", stage="gateway", code=ErrorCode.UNAVAILABLE) from None
+        except httpx.TimeoutException as exc:
+            raise ServerUnreachable(
+                f"GE-Act server at {self.base_url} timed out ({type(exc).__name__}) after {self.timeout:g} s; "
+                f"not retried (the caller asks again with a fresh observation); is the gateway running?",
+                stage="gateway", code=ErrorCode.TIMEOUT) from None
+        except httpx.TransportError as exc:  # dropped mid-request: the server may have acted on it
+            raise ServerUnreachable(
+                f"GE-Act server at {self.base_url} dropped the connection ({type(exc).__name__}: {exc}); "
+                f"not retried; is the gateway running?", stage="gateway", code=ErrorCode.UNAVAILABLE) from None
 
     def _decode(self, reply) -> Any:
         ctype = reply.headers.get("content-type", "")
