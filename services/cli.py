@@ -63,6 +63,9 @@ def serve(
     state_file: Optional[str] = typer.Option(None, help="write the children's pids here (JSON)"),
     openpi_port: Optional[int] = typer.Option(None, min=0, max=65535,
                                               help="also serve openpi clients (websocket) on this port; off unless given"),
+    worker_metrics_port: Optional[int] = typer.Option(None, min=1, max=65535,
+                                                      help="workers serve Prometheus metrics on this port and the "
+                                                           "next ones, one each (printed); off unless given"),
 ) -> None:
     """Start the gateway and every worker as separate processes; stop them all on Ctrl-C/SIGTERM."""
     from services.launcher import ServeSettings, parse_replicas, run_stack
@@ -76,7 +79,7 @@ def serve(
         preset=preset, checkpoint=ckpt, http_host=http_host, http_port=http_port, zenoh_listen=zenoh_listen,
         replicas=reps, torch_threads=torch_threads, max_batch=max_batch, max_wait_ms=max_wait_ms,
         stage_timeout_s=stage_timeout, ready_timeout_s=ready_timeout, state_file=state_file,
-        openpi_port=openpi_port)))
+        openpi_port=openpi_port, worker_metrics_port=worker_metrics_port)))
 
 
 def worker(
@@ -92,6 +95,10 @@ def worker(
     max_wait_ms: float = typer.Option(1.0, min=0),
     torch_threads: int = typer.Option(int(os.environ.get("GEACT_TORCH_THREADS", "1")), min=1),
     device: str = typer.Option("cpu", help="torch device, e.g. cuda:0"),
+    metrics_port: Optional[int] = typer.Option(None, min=0, max=65535, help="serve this worker's Prometheus "
+                                               "metrics on GET /metrics at this port (0: any free port); off "
+                                               "unless given"),
+    metrics_host: str = typer.Option("127.0.0.1", help="bind address of --metrics-port"),
     log_level: str = typer.Option("info"),
 ) -> None:
     """Serve one worker kind's stages over Zenoh until SIGTERM/SIGINT."""
@@ -106,7 +113,8 @@ def worker(
     zs = ZenohSettings.from_strings(listen=listen, connect=connect, mode=mode)
     rc = run_worker(WorkerSettings(
         kind=kind, zenoh=zs, preset=preset, checkpoint=ckpt, seed=seed, worker_id=worker_id,
-        batch=BatchSettings(max_batch, max_wait_ms), torch_threads=torch_threads, device=device))
+        batch=BatchSettings(max_batch, max_wait_ms), torch_threads=torch_threads, device=device,
+        metrics_port=metrics_port, metrics_host=metrics_host))
     # Everything is undeclared and the session closed by now; skipping interpreter teardown
     # (torch/transformers/zenoh finalizers) makes the exit immediate and never hangs.
     logging.shutdown()
@@ -123,6 +131,8 @@ def gateway(
     http_port: int = typer.Option(8000),
     stage_timeout: float = typer.Option(10.0, min=0.1, help="seconds per stage hop before 503"),
     max_body_mb: float = typer.Option(32.0, help="request body cap (413 above)"),
+    body_timeout: float = typer.Option(30.0, min=0.1, max=3600, help="seconds a client may take to send its "
+                                                                     "body (408 after; stops slow-loris uploads)"),
     model_name: Optional[str] = typer.Option(None, help="model name until a worker reports one"),
     log_level: str = typer.Option("info"),
     openpi_port: Optional[int] = typer.Option(None, min=0, max=65535,
@@ -140,7 +150,8 @@ def gateway(
     settings = GatewaySettings(
         zenoh=ZenohSettings.from_strings(listen=zenoh_listen, connect=connect, mode=mode),
         timeouts=StageTimeouts.uniform(stage_timeout), api_token=GatewaySettings.token_from_env(),
-        max_body_bytes=int(max_body_mb * 1024 * 1024), model_name=model_name, console_robots=console_robots)
+        max_body_bytes=int(max_body_mb * 1024 * 1024), body_timeout_s=body_timeout, model_name=model_name,
+        console_robots=console_robots)
     openpi = None
     if openpi_port is not None:
         from services.gateway.openpi import OpenpiSettings

@@ -7,8 +7,11 @@ ours reads until the subscriber is undeclared.
 
 from __future__ import annotations
 
+import logging
 import threading
 from typing import Any, Callable, Optional
+
+log = logging.getLogger("geact.drain")
 
 
 class DrainedSubscriber:
@@ -36,4 +39,7 @@ class DrainedSubscriber:
                 sample = channel.recv()
             except Exception:
                 return
-            self.on_sample(sample)
+            try:
+                self.on_sample(sample)
+            except Exception:  # one bad sample must never end the subscription for every later one
+                log.exception("subscriber %s: a sample could not be handled (kept subscribed)", self.name)

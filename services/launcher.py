@@ -65,6 +65,7 @@ class ServeSettings:
     grace_s: float = 5.0
     state_file: Optional[str] = None  # JSON with the children's pids (tests, tooling)
     openpi_port: Optional[int] = None  # the gateway also serves openpi clients (websocket) here
+    worker_metrics_port: Optional[int] = None  # worker j serves its /metrics on this port + j
 
     def __post_init__(self) -> None:
         if (self.preset is None) == (self.checkpoint is None):
@@ -82,6 +83,7 @@ class Stack:
     def __init__(self, s: ServeSettings):
         self.s = s
         self.children: list[tuple[str, subprocess.Popen]] = []
+        self.metrics_urls: dict[str, str] = {}  # worker name -> its /metrics (--worker-metrics-port)
 
     def _spawn(self, name: str, args: list[str]) -> None:
         cmd = [sys.executable, "-m", "services.cli", *args]
@@ -98,15 +100,21 @@ class Stack:
                                 *(["--openpi-port", str(s.openpi_port)] if s.openpi_port is not None else [])])
         for kind, n in s.replicas.items():
             for i in range(n):
+                metrics = []
+                if s.worker_metrics_port is not None:
+                    port = s.worker_metrics_port + len(self.children) - 1  # the gateway is child 0
+                    metrics = ["--metrics-port", str(port)]
+                    self.metrics_urls[f"{kind}-{i}"] = f"http://127.0.0.1:{port}/metrics"
                 self._spawn(f"{kind}-{i}", ["worker", kind, "--connect", s.zenoh_listen, *src,
                                             "--torch-threads", str(s.torch_threads), "--max-batch", str(s.max_batch),
-                                            "--max-wait-ms", str(s.max_wait_ms)])
+                                            "--max-wait-ms", str(s.max_wait_ms), *metrics])
         self.write_state()
 
     def write_state(self) -> None:
         if self.s.state_file:
             state = {"launcher": os.getpid(), "url": self.url,
-                     "children": [{"name": n, "pid": p.pid, "args": p.args} for n, p in self.children]}
+                     "children": [{"name": n, "pid": p.pid, "args": p.args} for n, p in self.children],
+                     "worker_metrics": self.metrics_urls}
             tmp = Path(self.s.state_file + ".tmp")
             tmp.write_text(json.dumps(state))
             tmp.replace(self.s.state_file)
@@ -162,6 +170,8 @@ def run_stack(s: ServeSettings) -> int:
         print(f"geact serve: ready at {stack.url} ({src}); docs at {stack.url}/docs", flush=True)
         if s.openpi_port is not None:
             print(f"geact serve: openpi clients: ws://{s.http_host}:{s.openpi_port}", flush=True)
+        for name, url in stack.metrics_urls.items():
+            print(f"geact serve: {name} metrics at {url}", flush=True)
         print(f"geact serve: actions are published on {ACTION_KEY_TEMPLATE}, observations accepted on "
               f"{OBSERVATION_KEY_TEMPLATE} (Zenoh {s.zenoh_listen})", flush=True)
         while not stop.wait(0.5):

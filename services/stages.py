@@ -5,8 +5,13 @@ Each handler splits its work in two so one bad request never fails a batch:
     field (shapes against THIS model, served embodiment); `check_serial` (the token window)
     runs on the compute thread because the tokenizer is not thread-safe;
   * `run` takes a list of already-checked requests that share a `batch_key` and makes ONE
-    batched Policy call (dynamic batching, issue "Concurrency").
+    batched Policy call (dynamic batching, issue "Concurrency"). It returns one item per request:
+    the result, or the ProtocolError of a request whose own output is unusable (so one request's
+    overflow fails that request, not its batch-mates).
 Requests that cannot share a call (a fixed plan seed, different image sizes) get distinct keys.
+Sizes are checked against what the gateway sends (IMAGE_SIZE, at most V x 6 frames to decode):
+the schemas alone admit any H x W image or frame count, and a 2000 x 3000 image or 200 decode
+frames would hold the compute thread for seconds to minutes.
 """
 
 from __future__ import annotations
@@ -17,9 +22,9 @@ from typing import Any, Hashable, Sequence
 import numpy as np
 import torch
 
-from geact_proto import (IMAGE_SIZE, MAX_ACTION_DIM, DecodeRequest, DecodeResult, EncodeRequest, EncodeResult,
-                         GroundingRequest, GroundingResult, IdmRequest, IdmResult, PlanRequest, PlanResult, Stage,
-                         ValidationFailure, get_embodiment)
+from geact_proto import (IMAGE_SIZE, MAX_ACTION_DIM, PREDICTED_FRAMES, DecodeRequest, DecodeResult, EncodeRequest,
+                         EncodeResult, GroundingRequest, GroundingResult, IdmRequest, IdmResult, PlanRequest,
+                         PlanResult, ProtocolError, Stage, ValidationFailure, get_embodiment)
 from geact_proto.schemas._arrays import describe
 
 from geact_server.models.vlm import GroundingOutput
@@ -89,6 +94,11 @@ class StageHandler:
 class GroundingHandler(StageHandler):
     stage, request_type = Stage.GROUNDING, GroundingRequest
 
+    def check(self, req: GroundingRequest) -> None:
+        if req.image.shape[:2] != IMAGE_SIZE:
+            raise ValidationFailure("image", f"uint8 array of shape ({IMAGE_SIZE[0]}, {IMAGE_SIZE[1]}, 3) "
+                                    "(the head view)", describe(req.image))
+
     def check_serial(self, req: GroundingRequest) -> None:
         n = self.policy.vlm.count_tokens(req.instruction)
         if n > self.policy.vlm.text_window:
@@ -151,17 +161,31 @@ class IdmHandler(StageHandler):
         self.shapes.check_latents(req.latents, "latents", 1)
         self.shapes.check_latents(req.future, "future", req.future.shape[1])
 
-    def run(self, reqs: list[IdmRequest]) -> list[IdmResult]:
+    def run(self, reqs: list[IdmRequest]) -> list[IdmResult | ProtocolError]:
         state = torch.zeros(len(reqs), MAX_ACTION_DIM)
         for i, r in enumerate(reqs):
             state[i, : r.state.shape[0]] = torch.from_numpy(np.array(r.state, dtype=np.float32))  # writable copy
         dense, sparse = self.policy.act(_float32([r.latents for r in reqs]), _float32([r.future for r in reqs]),
                                         state, [r.embodiment for r in reqs])
-        out = []
+        out: list[IdmResult | ProtocolError] = []
         for i, r in enumerate(reqs):
             dof = get_embodiment(r.embodiment).dof
-            out.append(IdmResult(actions=dense[i, :, :dof].numpy(), sparse_actions=sparse[i, :, :dof].numpy()))
+            try:
+                out.append(IdmResult(actions=dense[i, :, :dof].numpy(), sparse_actions=sparse[i, :, :dof].numpy()))
+            except ValidationFailure as e:  # finite inputs (IdmRequest checks) that overflowed
+                out.append(_overflow(r, e))
         return out
+
+
+def _overflow(req: IdmRequest, err: ValidationFailure) -> ValidationFailure:
+    """The IDM's actions came out non-finite from finite inputs: some input is large enough to
+    overflow. Name the input with the largest magnitude (the one to look at), not `actions`."""
+    sizes = {name: float(np.max(np.abs(np.asarray(getattr(req, name), dtype=np.float64)), initial=0.0))
+             for name in ("state", "latents", "future")}
+    field = max(sizes, key=sizes.get)
+    return ValidationFailure(field, "values small enough for finite actions (the IDM overflowed)",
+                             f"max |x| {sizes[field]:.3g}; {err.envelope.field} = {err.envelope.received}",
+                             stage=Stage.IDM.value)
 
 
 class DecodeHandler(StageHandler):
@@ -169,6 +193,11 @@ class DecodeHandler(StageHandler):
 
     def check(self, req: DecodeRequest) -> None:
         self.shapes.check_latents(req.latents, "latents", None)
+        frames, most = int(np.prod(req.latents.shape[:-2])), self.shapes.views * PREDICTED_FRAMES
+        if not 1 <= frames <= most:
+            raise ValidationFailure("latents", f"1 to {most} frames of ({self.shapes.tokens}, {self.shapes.channels}) "
+                                    f"latents ({self.shapes.views} views x {PREDICTED_FRAMES} predicted)",
+                                    f"{frames} frames: {describe(req.latents)}")
 
     def batch_key(self, req: DecodeRequest) -> Hashable:
         return req.latents.shape

@@ -6,6 +6,9 @@ Threads, and why:
     and answers bad ones at once with a typed error, so one bad request never costs a batch;
   * one compute thread: the model is not re-entrant and torch already uses its own threads;
     it takes batches from the Batcher and answers every query it took (never a silent reply).
+    Nothing a request contains may end it: a failure is that request's error reply.
+Counts (served, errors) are Prometheus counters (services/worker_metrics.py), updated from all of
+these threads; `--metrics-port` serves them.
 Shutdown (SIGTERM/SIGINT): liveliness tokens first (the gateway stops routing here), then the
 queryables (receivers drain their channels), then the batcher drains, then the session closes.
 """
@@ -29,6 +32,7 @@ from geact_proto import (DEFAULT_MAX_BYTES, WORKER_STAGES, ProtocolError, Stage,
                          ValidationFailure, error_packb, liveliness_key, stage_key)
 
 from services.batching import BatchSettings, Batcher, Pending
+from services.worker_metrics import WorkerMetrics
 from services.zconfig import ZenohSettings, open_session
 from services.zrpc import health_key, replica_key
 
@@ -49,6 +53,8 @@ class WorkerSettings:
     device: str = "cpu"
     max_request_bytes: int = DEFAULT_MAX_BYTES
     drain_timeout_s: float = 10.0
+    metrics_port: Optional[int] = None  # serve GET /metrics here (0: any free port); None: off
+    metrics_host: str = "127.0.0.1"
 
     def __post_init__(self) -> None:
         if self.kind not in WORKER_STAGES:
@@ -57,6 +63,8 @@ class WorkerSettings:
             raise ValueError("WorkerSettings: give exactly one of preset or checkpoint")
         if self.torch_threads < 1:
             raise ValueError(f"WorkerSettings.torch_threads: expected >= 1, got {self.torch_threads}")
+        if self.metrics_port is not None and not 0 <= self.metrics_port <= 65535:
+            raise ValueError(f"WorkerSettings.metrics_port: expected 0..65535 or None, got {self.metrics_port}")
 
     @property
     def stages(self) -> tuple[Stage, ...]:
@@ -111,13 +119,28 @@ class Worker:
         self._tokens: list[Any] = []
         self._stopped = threading.Event()
         self._started = time.time()
-        self.served = 0
-        self.errors = 0
+        self.metrics = WorkerMetrics(self.worker_id, settings.kind, [s.value for s in settings.stages],
+                                     model=getattr(self.policy, "model_name", "unknown"),
+                                     queued=lambda: len(self.batcher))
+        self.metrics_port: Optional[int] = None
+
+    @property
+    def served(self) -> int:
+        return self.metrics.total("served")
+
+    @property
+    def errors(self) -> int:
+        return self.metrics.total("errors")
 
     # -- lifecycle -------------------------------------------------------------------------
 
     def start(self, session: Any) -> "Worker":
         import zenoh
+
+        if self.settings.metrics_port is not None:  # first: a port in use fails before anything is declared
+            self.metrics_port = self.metrics.serve(self.settings.metrics_port, self.settings.metrics_host)
+            log.info("worker %s: metrics on http://%s:%d/metrics", self.worker_id, self.settings.metrics_host,
+                     self.metrics_port)
 
         for stage, handler in self.handlers.items():
             for key in (stage_key(stage), replica_key(stage.value, self.worker_id)):
@@ -153,13 +176,20 @@ class Worker:
         self.batcher.close()  # compute finishes the in-flight batches, then exits
         for t in self._threads:
             t.join(max(0.0, deadline - time.monotonic()))
+        self.metrics.close()
         log.info("worker %s stopped (served %d, errors %d)", self.worker_id, self.served, self.errors)
 
     # -- threads ---------------------------------------------------------------------------
 
     def _error(self, query: Any, err: BaseException, stage: Stage) -> None:
-        self.errors += 1
-        _reply(query, error_packb(err, stage=stage.value), {"worker": self.worker_id})
+        code = err.envelope.code.value if isinstance(err, ProtocolError) else "internal"
+        self.metrics.errors.labels(stage.value, code).inc()
+        try:
+            payload = error_packb(err, stage=stage.value)
+        except Exception:  # an error that cannot be encoded still gets an answer
+            log.exception("stage %s: could not encode an error reply", stage.value)
+            payload = error_packb(RuntimeError(f"{type(err).__name__} (unencodable message)"), stage=stage.value)
+        _reply(query, payload, {"worker": self.worker_id})
 
     def _receive(self, channel: Any, stage: Stage) -> None:
         handler = self.handlers[stage]
@@ -175,6 +205,7 @@ class Worker:
                     raise ValidationFailure("payload", f"a msgpack {handler.request_type.__name__}", "no payload")
                 req = handler.request_type.unpackb(payload.to_bytes(), max_bytes=self.settings.max_request_bytes)
                 handler.check(req)
+                key = handler.batch_key(req)
             except ProtocolError as e:
                 self._error(query, e, stage)
                 continue
@@ -185,47 +216,61 @@ class Worker:
             if self.batcher.closed:  # only after a receiver outlived the drain timeout
                 self._error(query, StageUnavailable(f"worker {self.worker_id} is shutting down", stage=stage.value), stage)
                 continue
-            self.batcher.put(Pending(stage, handler.batch_key(req), req, query, t_recv))
+            self.batcher.put(Pending(stage, key, req, query, t_recv))
 
     def _compute(self) -> None:
         while True:
             batch = self.batcher.next_batch()
             if batch is None:
                 return
-            stage = batch[0].stage
-            handler = self.handlers[stage]
-            ok = []
-            for p in batch:
-                try:
-                    handler.check_serial(p.request)
-                    ok.append(p)
-                except Exception as e:
-                    if not isinstance(e, ProtocolError):
-                        log.exception("stage %s: request check failed", stage.value)
-                    self._error(p.query, e, stage)
-            batch = ok
-            if not batch:
-                continue
-            t0 = time.perf_counter()
+            answered: set[int] = set()
             try:
-                results = handler.run([p.request for p in batch])
-                failure: Optional[BaseException] = None
-            except ProtocolError as e:
-                results, failure = [], e
+                self._compute_batch(batch, answered)
+            except Exception as e:  # a bug past every guard below: answer the rest, log, keep computing
+                log.exception("stage %s: batch of %d failed unexpectedly", batch[0].stage.value, len(batch))
+                for i, p in enumerate(batch):
+                    if i not in answered:
+                        self._error(p.query, e, p.stage)
+
+    def _compute_batch(self, batch: list[Pending], answered: set[int]) -> None:
+        """Run one batch, adding each answered request's index in `batch` to `answered`."""
+        stage = batch[0].stage
+        handler = self.handlers[stage]
+        ok: list[int] = []
+        for i, p in enumerate(batch):
+            try:
+                handler.check_serial(p.request)
+                ok.append(i)
             except Exception as e:
-                log.exception("stage %s: batch of %d failed", stage.value, len(batch))
-                results, failure = [], e
-            compute_ms = (time.perf_counter() - t0) * 1e3
-            for i, p in enumerate(batch):
-                if failure is not None:
-                    self._error(p.query, failure, stage)
-                    continue
-                queue_ms = (t0 - p.t_recv) * 1e3
-                res = results[i].model_copy(update={"timing_ms": {stage.value: compute_ms,
-                                                                   f"{stage.value}.queue": queue_ms}})
-                self.served += 1
-                _reply(p.query, res.packb(), {"worker": self.worker_id, "batch": len(batch),
-                                              "compute_ms": compute_ms, "queue_ms": queue_ms})
+                if not isinstance(e, ProtocolError):
+                    log.exception("stage %s: request check failed", stage.value)
+                answered.add(i)
+                self._error(p.query, e, stage)
+        if not ok:
+            return
+        t0 = time.perf_counter()
+        try:
+            results = list(handler.run([batch[i].request for i in ok]))
+            if len(results) != len(ok):
+                raise RuntimeError(f"stage {stage.value} returned {len(results)} results for {len(ok)} requests")
+        except Exception as e:
+            if not isinstance(e, ProtocolError):
+                log.exception("stage %s: batch of %d failed", stage.value, len(ok))
+            results = [e] * len(ok)
+        compute_ms = (time.perf_counter() - t0) * 1e3
+        for i, res in zip(ok, results):
+            p = batch[i]
+            if isinstance(res, BaseException):  # the batch failed, or this request's own output did
+                answered.add(i)
+                self._error(p.query, res, stage)
+                continue
+            queue_ms = (t0 - p.t_recv) * 1e3
+            res = res.model_copy(update={"timing_ms": {stage.value: compute_ms, f"{stage.value}.queue": queue_ms}})
+            payload = res.packb()  # before `answered`: if this raises, _compute answers with the error
+            answered.add(i)
+            self.metrics.served.labels(stage.value).inc()
+            _reply(p.query, payload, {"worker": self.worker_id, "batch": len(ok),
+                                      "compute_ms": compute_ms, "queue_ms": queue_ms})
 
     def health(self) -> dict[str, Any]:
         return {"worker_id": self.worker_id, "kind": self.settings.kind, "stages": [s.value for s in self.handlers],

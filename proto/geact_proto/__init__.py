@@ -10,9 +10,10 @@ from geact_proto.constants import (CONTROL_HZ, DENSE_ACTIONS, DT, EXECUTE_N, IMA
                                    MAX_INSTRUCTION_CHARS, PREDICTED_FRAMES, PROTOCOL_VERSION, SPARSE_ACTIONS)
 from geact_proto.embodiments import (EMBODIMENT_REGISTRY, EMBODIMENTS, Embodiment, embodiment_names,
                                      get_embodiment, pad_to_model, unpad)
-from geact_proto.errors import (CodecError, ErrorCode, ErrorEnvelope, InternalError, PayloadTooLarge,
-                                ProtocolError, ProtocolMismatch, StageTimeout, StageUnavailable, Unauthenticated,
-                                UnsupportedMedia, ValidationFailure, error_from_envelope)
+from geact_proto.errors import (CodecError, ErrorCode, ErrorEnvelope, InternalError, MethodNotAllowed, NotFound,
+                                PayloadTooLarge, ProtocolError, ProtocolMismatch, RequestTimeout, StageTimeout,
+                                StageUnavailable, Unauthenticated, UnsupportedMedia, ValidationFailure,
+                                error_from_envelope)
 from geact_proto.keys import (ACTION_KEY_TEMPLATE, KEY_PREFIX, OBSERVATION_KEY_TEMPLATE, PIPELINE, WORKER_STAGES,
                               Stage, action_key, liveliness_key, liveliness_selector, observation_key,
                               parse_liveliness_key, stage_key)
@@ -23,9 +24,9 @@ from geact_proto.schemas import (ActionChunk, ChunkInfo, DecodeRequest, DecodeRe
 
 __all__ = [
     # errors
-    "CodecError", "ErrorCode", "ErrorEnvelope", "InternalError", "PayloadTooLarge", "ProtocolError",
-    "ProtocolMismatch", "StageTimeout", "StageUnavailable", "Unauthenticated", "UnsupportedMedia",
-    "ValidationFailure", "error_from_envelope",
+    "CodecError", "ErrorCode", "ErrorEnvelope", "InternalError", "MethodNotAllowed", "NotFound", "PayloadTooLarge",
+    "ProtocolError", "ProtocolMismatch", "RequestTimeout", "StageTimeout", "StageUnavailable", "Unauthenticated",
+    "UnsupportedMedia", "ValidationFailure", "error_from_envelope",
     # constants
     "CONTROL_HZ", "DENSE_ACTIONS", "DT", "EXECUTE_N", "IMAGE_SIZE", "MAX_ACTION_DIM", "MAX_INSTRUCTION_CHARS",
     "PREDICTED_FRAMES", "PROTOCOL_VERSION", "SPARSE_ACTIONS",

@@ -32,6 +32,9 @@ from geact_proto.errors import CodecError, PayloadTooLarge
 ARRAY_EXT_CODE: Final[int] = 1
 DEFAULT_MAX_BYTES: Final[int] = 256 * 1024 * 1024
 MAX_NDIM: Final[int] = 8
+# Levels of nested maps and lists a document may have. Every geact message has at most 4; msgpack allows
+# 1024, which is past Python's recursion limit for the tree walks below (a crash, not an error).
+MAX_DEPTH: Final[int] = 32
 
 # The closed set of dtypes a peer may send. Anything else (object, str, structured, complex,
 # datetime) is refused: object arrays could not be rebuilt without pickle anyway.
@@ -137,13 +140,48 @@ def decode_array(ext: msgpack.ExtType | bytes, *, field: str = "array", copy: bo
     arr = np.frombuffer(data, dtype=dtype, count=count, offset=1 + hlen)
     if dtype.itemsize > 1 and name == "bfloat16" and not _LITTLE_HOST:  # pragma: no cover
         arr = arr.view("<u2").astype("=u2").view(dtype)
-    arr = arr.reshape(tuple(shape))
+    try:
+        arr = arr.reshape(tuple(shape))
+    except (ValueError, OverflowError):
+        # Only a zero-sized array gets here with dims numpy cannot index, e.g. (0, 10**19):
+        # the byte count matched (0 == 0) but the shape is still not an array.
+        raise CodecError(field, "dims numpy can hold (each below 2**63, the size below 2**63 bytes)",
+                         f"shape {shape}") from None
     return arr.copy() if copy else arr
 
 
 # --------------------------------------------------------------------------- documents
 
-def _encode_tree(obj: Any, root: str, path: str) -> Any:
+def _too_deep(root: str, path: str, limit: int = MAX_DEPTH) -> CodecError:
+    return CodecError(_path(root, path), f"at most {limit} levels of nested maps and lists",
+                      f"more than {limit} levels")
+
+
+def check_depth(obj: Any, *, field: str = "payload", limit: int = MAX_DEPTH) -> Any:
+    """Raise CodecError naming the path where maps and lists nest more than `limit` levels (the rule
+    `unpackb` applies), iteratively so absurd nesting costs no recursion. For documents that did not
+    come through `unpackb`: JSON bodies."""
+    stack: list[tuple[Any, str, int]] = [(obj, "", 0)]
+    while stack:
+        node, path, depth = stack.pop()
+        if not isinstance(node, (dict, list)):
+            continue
+        if depth >= limit:
+            raise _too_deep(field, path, limit)
+        items = node.items() if isinstance(node, dict) else enumerate(node)
+        for key, value in items:
+            if isinstance(value, (dict, list)):
+                if isinstance(node, dict):
+                    sub = f"{path}.{key}" if path else str(key)
+                else:
+                    sub = f"{_path(field, path)}[{key}]"
+                stack.append((value, sub, depth + 1))
+    return obj
+
+
+def _encode_tree(obj: Any, root: str, path: str, depth: int = 0) -> Any:
+    if depth >= MAX_DEPTH and isinstance(obj, (dict, list, tuple)):
+        raise _too_deep(root, path)
     if isinstance(obj, np.ndarray):
         return encode_array(obj, field=_path(root, path))
     if isinstance(obj, dict):
@@ -151,10 +189,10 @@ def _encode_tree(obj: Any, root: str, path: str) -> Any:
         for key, value in obj.items():
             if not isinstance(key, str):
                 raise CodecError(_path(root, path), "string map keys", f"key {key!r}")
-            out[key] = _encode_tree(value, root, f"{path}.{key}" if path else key)
+            out[key] = _encode_tree(value, root, f"{path}.{key}" if path else key, depth + 1)
         return out
     if isinstance(obj, (list, tuple)):
-        return [_encode_tree(v, root, f"{_path(root, path)}[{i}]") for i, v in enumerate(obj)]
+        return [_encode_tree(v, root, f"{_path(root, path)}[{i}]", depth + 1) for i, v in enumerate(obj)]
     if isinstance(obj, (np.bool_, np.integer, np.floating)) or (
             isinstance(obj, np.generic) and dtype_name(obj.dtype) == "bfloat16"):
         return obj.item()  # a numpy scalar is just a number on the wire
@@ -164,18 +202,20 @@ def _encode_tree(obj: Any, root: str, path: str) -> Any:
                      type(obj).__name__)
 
 
-def _decode_tree(obj: Any, root: str, path: str, copy: bool) -> Any:
+def _decode_tree(obj: Any, root: str, path: str, copy: bool, depth: int = 0) -> Any:
+    if depth >= MAX_DEPTH and isinstance(obj, (dict, list)):
+        raise _too_deep(root, path)
     if isinstance(obj, msgpack.ExtType):
         return decode_array(obj, field=_path(root, path), copy=copy)
     if isinstance(obj, dict):  # fresh containers from msgpack: safe to fill in place
         for key, value in obj.items():
             if isinstance(value, (dict, list, msgpack.ExtType)):
-                obj[key] = _decode_tree(value, root, f"{path}.{key}" if path else str(key), copy)
+                obj[key] = _decode_tree(value, root, f"{path}.{key}" if path else str(key), copy, depth + 1)
         return obj
     if isinstance(obj, list):
         for i, value in enumerate(obj):
             if isinstance(value, (dict, list, msgpack.ExtType)):
-                obj[i] = _decode_tree(value, root, f"{_path(root, path)}[{i}]", copy)
+                obj[i] = _decode_tree(value, root, f"{_path(root, path)}[{i}]", copy, depth + 1)
         return obj
     return obj
 

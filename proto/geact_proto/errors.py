@@ -14,6 +14,9 @@ class ErrorCode(str, Enum):
     PAYLOAD_TOO_LARGE = "payload_too_large"  # (HTTP 413)
     UNSUPPORTED_MEDIA = "unsupported_media_type"  # (HTTP 415)
     UNAUTHENTICATED = "unauthenticated"  # (HTTP 401)
+    NOT_FOUND = "not_found"  # no such path, or a console frame already replaced (HTTP 404)
+    METHOD_NOT_ALLOWED = "method_not_allowed"  # the path exists, the method does not (HTTP 405)
+    REQUEST_TIMEOUT = "request_timeout"  # the client took too long to send its body (HTTP 408)
     UNAVAILABLE = "unavailable"  # no live worker for a stage (HTTP 503)
     TIMEOUT = "timeout"  # a stage did not answer in time (HTTP 503)
     PROTOCOL_MISMATCH = "protocol_mismatch"  # peers speak different protocol versions (HTTP 400)
@@ -40,10 +43,12 @@ class ProtocolError(Exception):
 
     def __init__(self, message: str, *, stage: str | None = None, field: str | None = None,
                  expected: str | None = None, received: Any = None, code: ErrorCode | None = None):
+        message = _text(message)
         super().__init__(message)
         self.envelope = ErrorEnvelope(
-            code=code or self.code, message=message, stage=stage, field=field,
-            expected=expected, received=None if received is None else _short(received))
+            code=code or self.code, message=message, stage=stage, field=None if field is None else _text(field),
+            expected=None if expected is None else _text(expected),
+            received=None if received is None else _short(received))
 
     @property
     def field(self) -> str | None:
@@ -70,8 +75,9 @@ class ValidationFailure(ProtocolError):
         # `hint` (e.g. "did you mean 'aloha'?") only extends the human message; the envelope's
         # structured fields stay machine-comparable.
         message = f"{field}: expected {expected}, received {_short(received)}"
+        # received as text always: a received None must read "None", not vanish from the envelope
         super().__init__(f"{message} ({hint})" if hint else message,
-                         stage=stage, field=field, expected=expected, received=received, code=code)
+                         stage=stage, field=field, expected=expected, received=_short(received), code=code)
 
 
 class CodecError(ValidationFailure):
@@ -89,6 +95,20 @@ class PayloadTooLarge(CodecError):
 
 class UnsupportedMedia(ProtocolError):
     code = ErrorCode.UNSUPPORTED_MEDIA
+
+
+class NotFound(ProtocolError):
+    code = ErrorCode.NOT_FOUND
+
+
+class MethodNotAllowed(ProtocolError):
+    code = ErrorCode.METHOD_NOT_ALLOWED
+
+
+class RequestTimeout(ProtocolError):
+    """The client did not finish sending its request in time (a slow or stalled upload)."""
+
+    code = ErrorCode.REQUEST_TIMEOUT
 
 
 class Unauthenticated(ProtocolError):
@@ -121,6 +141,9 @@ _CLASS_FOR_CODE: dict[ErrorCode, type[ProtocolError]] = {
     ErrorCode.PAYLOAD_TOO_LARGE: PayloadTooLarge,
     ErrorCode.UNSUPPORTED_MEDIA: UnsupportedMedia,
     ErrorCode.UNAUTHENTICATED: Unauthenticated,
+    ErrorCode.NOT_FOUND: NotFound,
+    ErrorCode.METHOD_NOT_ALLOWED: MethodNotAllowed,
+    ErrorCode.REQUEST_TIMEOUT: RequestTimeout,
     ErrorCode.UNAVAILABLE: StageUnavailable,
     ErrorCode.TIMEOUT: StageTimeout,
     ErrorCode.PROTOCOL_MISMATCH: ProtocolMismatch,
@@ -133,6 +156,17 @@ def error_from_envelope(env: ErrorEnvelope) -> ProtocolError:
     return _CLASS_FOR_CODE.get(env.code, ProtocolError).from_envelope(env)
 
 
+def _text(text: str) -> str:
+    """Text every encoder can write: a lone surrogate (legal in a Python str, and what JSON's
+    "\\ud800" decodes to) would make the UTF-8 encoders of JSON and msgpack raise while sending the
+    very error that reports it."""
+    try:
+        text.encode("utf-8")
+        return text
+    except UnicodeEncodeError:
+        return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
 def _short(value: Any, limit: int = 120) -> str:
-    text = value if isinstance(value, str) else repr(value)
+    text = _text(value if isinstance(value, str) else repr(value))
     return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -15,11 +15,16 @@ from typing import TYPE_CHECKING, Any, Optional
 
 import msgpack
 from fastapi import Depends, FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from geact_proto import (ACTION_KEY_TEMPLATE, OBSERVATION_KEY_TEMPLATE, PayloadTooLarge, ProtocolError,
-                         StageUnavailable, Unauthenticated, Metadata, WireError, action_key)
+from geact_proto import (ACTION_KEY_TEMPLATE, EMBODIMENT_REGISTRY, EMBODIMENTS, MAX_ACTION_DIM, MAX_INSTRUCTION_CHARS,
+                         OBSERVATION_KEY_TEMPLATE, ErrorCode, MethodNotAllowed, NotFound, PayloadTooLarge,
+                         ProtocolError, RequestTimeout, StageUnavailable, Unauthenticated, Metadata, ValidationFailure,
+                         WireError, action_key)
+from geact_proto.schemas._arrays import describe
 
 from services.gateway.console import ConsoleStore, add_console_routes
 from services.gateway.errors import error_body, status_of
@@ -47,11 +52,15 @@ ACT_OPENAPI = {
                 "type": "object", "required": ["embodiment", "instruction", "images", "state"],
                 "additionalProperties": False,
                 "properties": {
-                    "embodiment": {"type": "string", "example": "aloha"},
-                    "instruction": {"type": "string", "maxLength": 1000},
-                    "images": {"type": "object", "description": "view name -> base64 JPEG or PNG, 256x384",
+                    "embodiment": {"type": "string", "enum": list(EMBODIMENTS), "example": "aloha"},
+                    "instruction": {"type": "string", "minLength": 1, "maxLength": MAX_INSTRUCTION_CHARS},
+                    "images": {"type": "object", "description": "view name -> base64 JPEG or PNG, 256x384 (the "
+                                                                "embodiment's views, GET /metadata)",
+                               "propertyNames": {"enum": sorted({v for e in EMBODIMENT_REGISTRY.values()
+                                                                 for v in e.views})},
                                "additionalProperties": {"type": "string", "format": "byte"}},
-                    "state": {"type": "array", "items": {"type": "number"}, "description": "proprio, dof floats"},
+                    "state": {"type": "array", "items": {"type": "number"}, "minItems": 1,
+                              "maxItems": MAX_ACTION_DIM, "description": "proprio, dof finite floats"},
                     "robot_id": {"type": "string", "default": "default", "pattern": "^[A-Za-z0-9_-]{1,64}$"},
                     "return_future": {"type": "boolean", "default": False}}}},
             MSGPACK: {"schema": {"type": "string", "format": "binary",
@@ -61,7 +70,9 @@ ACT_OPENAPI = {
     },
     "responses": {"200": {"description": "geact_proto.ActionChunk (JSON, or msgpack with Accept: "
                                          "application/msgpack)"},
-                  "401": {"description": "missing/wrong bearer token"}, "413": {"description": "body over the cap"},
+                  "401": {"description": "missing/wrong bearer token"},
+                  "408": {"description": "the body did not arrive within the body timeout (slow client)"},
+                  "413": {"description": "body over the cap"},
                   "415": {"description": "content type is neither JSON nor msgpack"},
                   "422": {"description": "a field is wrong; the envelope names it"},
                   "503": {"description": "a stage has no live worker or timed out; the envelope names it"}},
@@ -162,7 +173,8 @@ def create_app(settings: GatewaySettings, openpi: Optional["OpenpiSettings"] = N
                     metrics.requests.labels("zenoh_observation", code).inc()
 
                 gw.observations = ObservationServer(session, asyncio.get_running_loop(),
-                                                    settings.max_observation_bytes, handle, on_error).start()
+                                                    settings.max_observation_bytes, handle, on_error,
+                                                    executor=gw.executor).start()
             app.state.gateway = gw
             app.state.openpi = None
             try:
@@ -191,8 +203,17 @@ def create_app(settings: GatewaySettings, openpi: Optional["OpenpiSettings"] = N
             raise Unauthenticated("authorization: expected 'Bearer <GEACT_API_TOKEN>'", field="authorization",
                                   expected="Bearer <token>", received="a wrong token" if got else "nothing")
 
+    def endpoint(request: Request) -> str:
+        # The route's template, never the raw path: a label per path a scanner tries would grow
+        # /metrics (and the gateway's memory) without bound.
+        route = request.scope.get("route")
+        return getattr(route, "path", None) or "unmatched"
+
     def error_response(request: Request, err: BaseException, status: int) -> Response:
         headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
+        if status == 408:
+            # The rest of a half-sent body may still be on the way: end the connection with the reply.
+            headers = {"Connection": "close"}
         if wants_msgpack(request.headers.get("accept")):
             return Response(WireError.from_exception(err).packb(), status_code=status, media_type=MSGPACK,
                             headers=headers)
@@ -203,28 +224,70 @@ def create_app(settings: GatewaySettings, openpi: Optional["OpenpiSettings"] = N
         status = status_of(exc)
         if exc.envelope.stage is None:  # stage errors were counted where the hop failed
             metrics.errors.labels(exc.envelope.code.value, "gateway").inc()
-        metrics.requests.labels(request.url.path, str(status)).inc()
+        metrics.requests.labels(endpoint(request), str(status)).inc()
         return error_response(request, exc, status)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        # Routing's own 404/405 (and any HTTPException) get the envelope too, naming what is wrong.
+        path, method = request.url.path, request.method
+        if exc.status_code == 404:
+            err: ProtocolError = NotFound(f"path: no route for {path!r} ({exc.detail})", field="path",
+                                          expected="a path of the API (GET /openapi.json lists them)", received=path)
+        elif exc.status_code == 405:
+            allowed = (exc.headers or {}).get("allow", (exc.headers or {}).get("Allow", ""))
+            err = MethodNotAllowed(f"method: {method} is not served on {path!r}", field="method",
+                                   expected=allowed or "another method", received=method)
+        else:
+            err = ProtocolError(f"{exc.status_code}: {exc.detail}", field="request", expected="a valid request",
+                                received=f"{method} {path}",
+                                code=ErrorCode.INVALID_ARGUMENT if exc.status_code < 500 else ErrorCode.INTERNAL)
+            metrics.requests.labels(endpoint(request), str(exc.status_code)).inc()
+            return error_response(request, err, exc.status_code)
+        return await protocol_error(request, err)
+
+    @app.exception_handler(RequestValidationError)
+    async def bad_parameter(request: Request, exc: RequestValidationError) -> Response:
+        # FastAPI's own parameter checks (e.g. an int path segment): same envelope as ours.
+        first = (exc.errors() or [{}])[0]
+        loc = [str(x) for x in first.get("loc", ())]
+        field = ".".join(loc[1:]) if len(loc) > 1 else (loc[0] if loc else "request")
+        return await protocol_error(request, ValidationFailure(field, str(first.get("msg", "a valid value")),
+                                                               describe(first.get("input"))))
 
     @app.exception_handler(Exception)
     async def unexpected(request: Request, exc: Exception) -> Response:
         # Last resort only: every known failure is a ProtocolError with its own status.
         log.exception("unexpected error on %s", request.url.path)
         metrics.errors.labels("internal", "gateway").inc()
-        metrics.requests.labels(request.url.path, "500").inc()
+        metrics.requests.labels(endpoint(request), "500").inc()
         return error_response(request, exc, 500)
 
     async def read_body(request: Request) -> bytes:
-        cap = settings.max_body_bytes
+        cap, limit = settings.max_body_bytes, settings.body_timeout_s
         declared = request.headers.get("content-length")
         if declared is not None and declared.isdigit() and int(declared) > cap:
             raise PayloadTooLarge("body", f"at most {cap} bytes", f"{declared} bytes (content-length)")
-        chunks, size = [], 0
-        async for part in request.stream():
-            size += len(part)
-            if size > cap:
-                raise PayloadTooLarge("body", f"at most {cap} bytes", f"more than {cap} bytes")
-            chunks.append(part)
+        chunks: list[bytes] = []
+        size = 0
+
+        async def collect() -> None:
+            nonlocal size
+            async for part in request.stream():
+                size += len(part)
+                if size > cap:
+                    raise PayloadTooLarge("body", f"at most {cap} bytes", f"more than {cap} bytes")
+                chunks.append(part)
+
+        try:
+            # uvicorn has no body timeout of its own: without this a client that trickles its body
+            # holds the request (and what it buffered) for as long as it keeps the socket open.
+            await asyncio.wait_for(collect(), limit)
+        except asyncio.TimeoutError:
+            raise RequestTimeout(f"body: expected the whole body within {limit:g} s (--body-timeout), received "
+                                 f"{size} bytes of {declared or 'an unknown number of'} by then",
+                                 field="body", expected=f"the whole body within {limit:g} s",
+                                 received=f"{size} bytes in {limit:g} s") from None
         return b"".join(chunks)
 
     @app.post("/act", dependencies=[Depends(authorized)], openapi_extra=ACT_OPENAPI,

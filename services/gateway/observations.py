@@ -1,13 +1,20 @@
 """Zenoh-native robots: a msgpack observation put on observation_key(robot_id) yields a chunk
 (or a WireError) put on action_key(robot_id); no HTTP involved. The payload is the same
 document POST /act takes in msgpack (Observation.packb() is one), so both paths validate alike.
+
+The robot's action key is also its error key: whatever is wrong with an observation (not msgpack,
+too large, too deep, a bad field, a stage that failed) comes back there as a WireError naming the
+field, in place of the chunk the robot is waiting for. Nothing a robot puts ends the subscriber:
+every failure is answered or, when the key names no usable robot id (so there is no key to answer
+on), logged and counted.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
-from typing import Any, Awaitable, Callable
+from concurrent.futures import Executor
+from typing import Any, Awaitable, Callable, Optional
 
 from geact_proto import (OBSERVATION_KEY_TEMPLATE, ProtocolError, ValidationFailure, WireError, action_key,
                          unpackb)
@@ -25,11 +32,21 @@ def robot_of(key: str) -> str:
     return check_robot_id(str(key).split("/")[-2])
 
 
+def parse_observation(payload: bytes, robot: str, max_bytes: int) -> ActRequest:
+    doc = unpackb(payload, max_bytes=max_bytes, field="observation")
+    if isinstance(doc, dict):
+        doc["robot_id"] = robot  # the key names the robot; the reply goes to that robot
+    return from_document(doc)
+
+
 class ObservationServer:
     def __init__(self, session: Any, loop: asyncio.AbstractEventLoop, max_bytes: int,
-                 handle: Callable[[ActRequest], Awaitable[bytes]], on_error: Callable[[BaseException], None]):
+                 handle: Callable[[ActRequest], Awaitable[bytes]], on_error: Callable[[BaseException], None],
+                 executor: Optional[Executor] = None):
+        """`executor`: where payloads are decoded, off the event loop (JPEG/PNG decoding is CPU work
+        that would hold every HTTP request meanwhile); None: asyncio's default executor."""
         self.session, self.loop, self.max_bytes = session, loop, max_bytes
-        self.handle, self.on_error = handle, on_error
+        self.handle, self.on_error, self.executor = handle, on_error, executor
         self._drain = DrainedSubscriber("observations", self._on_sample)
 
     def start(self) -> "ObservationServer":
@@ -44,17 +61,16 @@ class ObservationServer:
     def _on_sample(self, sample: Any) -> None:
         try:
             robot = robot_of(sample.key_expr)
-        except ValidationFailure:
+        except ValidationFailure as e:
             log.warning("observation on %s: robot id not usable in a key, dropped", sample.key_expr)
+            self.on_error(e)
             return
         asyncio.run_coroutine_threadsafe(self._serve(robot, sample.payload.to_bytes()), self.loop)
 
     async def _serve(self, robot: str, payload: bytes) -> None:
         try:
-            doc = unpackb(payload, max_bytes=self.max_bytes, field="observation")
-            if isinstance(doc, dict):
-                doc["robot_id"] = robot  # the key names the robot; the reply goes to that robot
-            out = await self.handle(from_document(doc))
+            req = await self.loop.run_in_executor(self.executor, parse_observation, payload, robot, self.max_bytes)
+            out = await self.handle(req)
         except Exception as e:  # every failure reaches the robot as a WireError on its action key
             if not isinstance(e, ProtocolError):
                 log.exception("observation from %s failed", robot)

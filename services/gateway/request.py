@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from geact_proto import Observation, UnsupportedMedia, ValidationFailure, unpackb
+from geact_proto.codec import check_depth
 from geact_proto.schemas._arrays import describe
 
 from services.gateway.images import decode_image
@@ -41,6 +42,9 @@ def parse_body(body: bytes, content_type: str | None, *, max_bytes: int) -> ActR
             doc = json.loads(body)
         except (ValueError, UnicodeDecodeError, RecursionError):  # RecursionError: absurd nesting
             raise ValidationFailure("body", "a JSON object", f"{len(body)} bytes that are not JSON") from None
+        # json parses ~990 levels; the checks below walk lists recursively, so hold JSON to the
+        # nesting limit msgpack bodies get in unpackb.
+        check_depth(doc, field="body")
     elif kind in MSGPACK_TYPES:
         doc = unpackb(body, max_bytes=max_bytes, field="body")  # CodecError names the tensor path
     else:
@@ -56,7 +60,9 @@ def from_document(doc: Any) -> ActRequest:
         raise ValidationFailure("body", "an object with fields " + ", ".join(FIELDS), describe(doc))
     for key in doc:
         if key not in FIELDS:
-            raise ValidationFailure(str(key), f"only the fields {list(FIELDS)}", f"an unknown field {key!r}")
+            # repr for "" and b"..." keys: the envelope must name *something* the client can find
+            name = key if isinstance(key, str) and key else repr(key)
+            raise ValidationFailure(name, f"only the fields {list(FIELDS)}", f"an unknown field {key!r}")
     fields = dict(doc)
     return_future = fields.pop("return_future", False)
     if not isinstance(return_future, bool):

@@ -45,6 +45,10 @@ class GatewaySettings:
     api_token: Optional[str] = None  # bearer token; None = open (loopback default)
     max_body_bytes: int = 32 * 1024 * 1024  # 3 raw views are 0.9 MB; 32 MB leaves room for PNGs
     max_observation_bytes: int = DEFAULT_MAX_BYTES // 8
+    # Seconds from the request's headers to the end of its body before 408: a client that trickles
+    # its body (slow-loris) is cut off instead of holding a connection and its buffers for ever.
+    # 32 MiB over a 10 Mbit/s uplink takes ~27 s; a real robot sends ~1 MB.
+    body_timeout_s: float = 30.0
     model_name: Optional[str] = None  # shown in /metadata until a worker reports its model
     publish_actions: bool = True  # also put each chunk on the robot's action key
     serve_observations: bool = True  # answer Zenoh-native observation puts
@@ -55,6 +59,9 @@ class GatewaySettings:
     def __post_init__(self) -> None:
         if self.max_body_bytes < 1024:
             raise ValueError(f"GatewaySettings.max_body_bytes: expected >= 1024, got {self.max_body_bytes}")
+        if not 0 < self.body_timeout_s <= 3600:
+            raise ValueError(f"GatewaySettings.body_timeout_s: expected seconds in (0, 3600], "
+                             f"got {self.body_timeout_s!r}")
         if self.console_robots < 0 or self.console_window_s <= 0:
             raise ValueError(f"GatewaySettings.console_robots/console_window_s: expected >= 0 / > 0, got "
                              f"{self.console_robots}/{self.console_window_s}")

@@ -22,13 +22,8 @@ from tests.services.helpers import endpoint, frame, free_port, json_body, msgpac
 
 
 @pytest.fixture(scope="module")
-def policy():
-    import torch
-
-    from geact_server.policy import Policy
-
-    torch.set_num_threads(1)
-    return Policy.from_preset("debug", seed=0)
+def policy(debug_policy):
+    return debug_policy
 
 
 class Stack:

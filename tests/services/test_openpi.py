@@ -62,13 +62,8 @@ def envelope(err: BaseException) -> dict:
 
 
 @pytest.fixture(scope="module")
-def stack():
-    import torch
-
-    from geact_server.policy import Policy
-
-    torch.set_num_threads(1)
-    policy = Policy.from_preset("debug", seed=0)
+def stack(debug_policy):
+    policy = debug_policy
     ep = endpoint(free_port())
     settings = GatewaySettings(zenoh=ZenohSettings(listen=(ep,)), timeouts=StageTimeouts.uniform(20.0))
     sessions, workers = [], []

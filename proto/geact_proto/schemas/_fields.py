@@ -20,6 +20,13 @@ def check_instruction(v: Any, field: str = "instruction") -> str:
         raise ValidationFailure(field, INSTRUCTION_EXPECTED, describe(v))
     if len(v) > MAX_INSTRUCTION_CHARS:
         raise ValidationFailure(field, INSTRUCTION_EXPECTED, f"{len(v)} characters")
+    try:
+        v.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        # A lone surrogate ("\\ud800" in JSON) is a legal Python str that no wire can carry: msgpack
+        # would fail packing it for the grounding worker, deep inside the gateway.
+        raise ValidationFailure(field, "valid Unicode text (no lone surrogates)",
+                                f"a lone surrogate at character {exc.start}") from None
     return v
 
 

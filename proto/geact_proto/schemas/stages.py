@@ -21,7 +21,7 @@ from pydantic import Field, field_validator, model_validator
 from geact_proto.constants import DENSE_ACTIONS, PREDICTED_FRAMES, SPARSE_ACTIONS
 from geact_proto.embodiments import Embodiment, get_embodiment
 from geact_proto.errors import ValidationFailure
-from geact_proto.schemas._arrays import describe, match_shape, require_array
+from geact_proto.schemas._arrays import describe, match_shape, require_array, require_finite
 from geact_proto.schemas._base import WireModel, check_request_id, new_request_id
 from geact_proto.schemas._fields import (check_instruction, check_seed, check_state_dof, check_timings,
                                          coerce_actions, coerce_state)
@@ -175,6 +175,10 @@ class PlanResult(StageResult):
 # --------------------------------------------------------------------------- IDM
 
 class IdmRequest(StageRequest):
+    """Latents must be finite here (not on the other hops): the IDM's output is the one result
+    checked for NaN, so a NaN latent would otherwise surface as an error about `actions`, a
+    field the caller never sent. The check costs microseconds at these sizes."""
+
     embodiment: str
     latents: np.ndarray  # [V, 1, N, C]
     future: np.ndarray  # [V, 6, N, C]
@@ -188,12 +192,12 @@ class IdmRequest(StageRequest):
     @field_validator("latents", mode="before")
     @classmethod
     def _latents(cls, v: Any) -> np.ndarray:
-        return require_array(v, "latents", kind="float", pattern=LATENT)
+        return require_finite(require_array(v, "latents", kind="float", pattern=LATENT), "latents")
 
     @field_validator("future", mode="before")
     @classmethod
     def _future(cls, v: Any) -> np.ndarray:
-        return require_array(v, "future", kind="float", pattern=FUTURE)
+        return require_finite(require_array(v, "future", kind="float", pattern=FUTURE), "future")
 
     @field_validator("state", mode="before")
     @classmethod

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from geact_proto.errors import ErrorCode, ErrorEnvelope, ProtocolError, error_from_envelope
+from geact_proto.errors import ErrorCode, ErrorEnvelope, ProtocolError, ValidationFailure, error_from_envelope
+from geact_proto.schemas._arrays import describe
 from geact_proto.schemas._base import WireModel, is_error_reply, raise_if_error
 
 __all__ = ["WireError", "error_packb", "is_error_reply", "raise_if_error"]
@@ -19,7 +20,11 @@ class WireError(WireModel):
 
     @classmethod
     def from_wire(cls, d: Any) -> "WireError":
-        return cls(**d) if isinstance(d, dict) else super().from_wire(d)  # do not raise the error itself
+        if isinstance(d, dict) and all(isinstance(k, str) for k in d):
+            return cls(**d)  # not super().from_wire: that would raise the error this message carries
+        if isinstance(d, dict):  # msgpack also allows bytes keys, which `**` refuses with a TypeError
+            raise ValidationFailure(cls.__name__, "a map of field names to values", describe(d))
+        return super().from_wire(d)
 
     @classmethod
     def from_exception(cls, err: BaseException, *, stage: str | None = None) -> "WireError":

@@ -12,10 +12,10 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Optional
 
-from fastapi import FastAPI, HTTPException, Request
+from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, RedirectResponse, Response, StreamingResponse
 
-from geact_proto import Unauthenticated, ValidationFailure
+from geact_proto import NotFound, Unauthenticated, ValidationFailure
 from geact_proto.keys import check_robot_id
 
 HERE = Path(__file__).resolve().parent
@@ -66,7 +66,8 @@ def add_console_routes(app: FastAPI, *, token: Optional[str], gateway: Callable[
     def store(request: Request):
         console = gateway(request).console
         if console is None:
-            raise HTTPException(404, "the console is off (geact gateway --console-robots 0)")
+            raise NotFound("path: the console is off (geact gateway --console-robots 0)", field="path",
+                           expected="a gateway with --console-robots > 0", received=request.url.path)
         return console
 
     async def in_console_thread(request: Request, fn: Callable, *args) -> Any:
@@ -98,7 +99,8 @@ def add_console_routes(app: FastAPI, *, token: Optional[str], gateway: Callable[
         # Open on purpose: the page's code and style hold nothing secret, and the "not
         # authorized" page needs its stylesheet. Every route with data checks the token.
         if name not in STATIC:
-            return JSONResponse({"error": {"code": "not_found", "message": f"no console file {name!r}"}}, 404)
+            raise NotFound(f"name: no console file {name!r}", field="name", expected=f"one of {sorted(STATIC)}",
+                           received=name)
         return Response(files[name], media_type=STATIC[name], headers=PAGE_HEADERS)
 
     def snapshot(request: Request) -> dict:
@@ -149,6 +151,8 @@ def add_console_routes(app: FastAPI, *, token: Optional[str], gateway: Callable[
             raise ValidationFailure("kind", "view or future", kind)
         data = await in_console_thread(request, console.image, robot_id, seq, kind, view, index)
         if data is None:  # replaced by a newer request meanwhile: the next event names the new one
-            return JSONResponse({"error": {"code": "not_found", "message": "no such frame (replaced?)"}}, 404)
+            raise NotFound(f"seq: no frame {kind}/{view}/{index} of request {seq} of {robot_id!r} (replaced by a "
+                           f"newer request?)", field="seq", expected="the seq of the robot's latest request",
+                           received=seq)
         # An entry's frames never change: a URL names one request's frame.
         return Response(data, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=300, immutable"})
