@@ -72,11 +72,16 @@ def serve(
         reps = parse_replicas(replicas)
     except ValueError as e:
         raise typer.BadParameter(str(e), param_hint="--replicas") from None
-    raise typer.Exit(run_stack(ServeSettings(
+    rc = run_stack(ServeSettings(
         preset=preset, checkpoint=ckpt, http_host=http_host, http_port=http_port, zenoh_listen=zenoh_listen,
         replicas=reps, torch_threads=torch_threads, max_batch=max_batch, max_wait_ms=max_wait_ms,
         stage_timeout_s=stage_timeout, ready_timeout_s=ready_timeout, state_file=state_file,
-        openpi_port=openpi_port)))
+        openpi_port=openpi_port))
+    # Every child is reaped by now; interpreter teardown (torch, imported for the preset check)
+    # took 1.5 s on an idle machine and 15 s on a loaded one, long after the stack was gone.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
 
 
 def worker(
@@ -130,6 +135,8 @@ def gateway(
                                                    "port; off unless given"),
     console_robots: int = typer.Option(8, min=0, help="GET /console shows the latest request of this many "
                                                       "robots; 0 turns the console off"),
+    drain_timeout: float = typer.Option(2.0, min=0.0, help="on SIGTERM: seconds to finish the requests in flight "
+                                                           "(new ones get 503) before answering the rest with 503"),
 ) -> None:
     """Serve the HTTP API and Zenoh-native observations. Reads GEACT_API_TOKEN (bearer token)."""
     from services.gateway import GatewaySettings, StageTimeouts, create_app
@@ -146,10 +153,11 @@ def gateway(
         from services.gateway.openpi import OpenpiSettings
 
         openpi = OpenpiSettings(port=openpi_port, host=http_host)
-    # serve_http ends open console streams on SIGTERM; anything else still running after 3 s
-    # (inside the launcher's 5 s grace) is cancelled rather than holding the shutdown.
-    serve_http(create_app(settings, openpi=openpi), host=http_host, port=http_port, log_level=log_level,
-               access_log=False, timeout_graceful_shutdown=3)
+    # On SIGTERM serve_http drains first (new requests 503, those in flight finish or get 503 after
+    # --drain-timeout), then uvicorn stops; anything still running 2 s after that is cancelled
+    # rather than holding the shutdown (all inside the launcher's 5 s grace).
+    serve_http(create_app(settings, openpi=openpi), drain_s=drain_timeout, host=http_host, port=http_port,
+               log_level=log_level, access_log=False, timeout_graceful_shutdown=2)
 
 
 def register(app: typer.Typer) -> None:

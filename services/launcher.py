@@ -2,7 +2,9 @@
 
 The gateway listens on the Zenoh endpoint and every worker connects to it (peer mode, no router
 needed on one machine). Children get PR_SET_PDEATHSIG so they die with the launcher even if it
-is SIGKILLed; on SIGTERM/SIGINT the launcher stops them itself: SIGTERM, a grace period, SIGKILL.
+is SIGKILLed; on SIGTERM/SIGINT the launcher stops them itself, the gateway first: it refuses new
+requests with 503 and finishes the ones in flight while the workers still serve them; then the
+workers. Each gets SIGTERM, a grace period from that signal, then SIGKILL.
 """
 
 from __future__ import annotations
@@ -82,6 +84,7 @@ class Stack:
     def __init__(self, s: ServeSettings):
         self.s = s
         self.children: list[tuple[str, subprocess.Popen]] = []
+        self.sigterm_at: dict[str, float] = {}
 
     def _spawn(self, name: str, args: list[str]) -> None:
         cmd = [sys.executable, "-m", "services.cli", *args]
@@ -106,7 +109,8 @@ class Stack:
     def write_state(self) -> None:
         if self.s.state_file:
             state = {"launcher": os.getpid(), "url": self.url,
-                     "children": [{"name": n, "pid": p.pid, "args": p.args} for n, p in self.children]}
+                     "children": [{"name": n, "pid": p.pid, "args": p.args} for n, p in self.children],
+                     "sigterm_at": self.sigterm_at}  # child name -> time.time() it was sent SIGTERM
             tmp = Path(self.s.state_file + ".tmp")
             tmp.write_text(json.dumps(state))
             tmp.replace(self.s.state_file)
@@ -133,11 +137,18 @@ class Stack:
         return False
 
     def stop(self) -> None:
-        for _, p in self.children:
+        """The gateway first (its drain needs the workers), then every worker at once."""
+        self._stop([(n, p) for n, p in self.children if n == "gateway"])
+        self._stop([(n, p) for n, p in self.children if n != "gateway"])
+
+    def _stop(self, group: list[tuple[str, subprocess.Popen]]) -> None:
+        for name, p in group:
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
+                self.sigterm_at[name] = time.time()
+        self.write_state()
         deadline = time.monotonic() + self.s.grace_s
-        for name, p in self.children:
+        for name, p in group:
             try:
                 p.wait(max(0.05, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import hmac
 import logging
+import signal
 import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
@@ -21,6 +22,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from geact_proto import (ACTION_KEY_TEMPLATE, OBSERVATION_KEY_TEMPLATE, PayloadTooLarge, ProtocolError,
                          StageUnavailable, Unauthenticated, Metadata, WireError, action_key)
 
+from services.gateway.admission import Admission
 from services.gateway.console import ConsoleStore, add_console_routes
 from services.gateway.errors import error_body, status_of
 from services.gateway.images import encode_png, png_base64
@@ -79,6 +81,7 @@ class Gateway:
         self.replicas = ReplicaTracker().start(session)
         self.orchestrator = Orchestrator(session, self.replicas, settings.timeouts, metrics, self.executor)
         self.observations: Optional[ObservationServer] = None
+        self.admission = Admission()  # requests in flight; the drain on SIGTERM (serve_http)
         # The console keeps the latest request per robot (references, no copies) and encodes its
         # thumbnails in a thread of its own, so a busy browser never competes with stage hops.
         self.console = (ConsoleStore(settings.console_robots, settings.console_window_s)
@@ -109,8 +112,9 @@ class Gateway:
     async def act(self, req: ActRequest, *, publish: bool, parse_ms: Optional[float] = None):
         """`parse_ms`: what decoding the body cost the caller (HTTP, openpi), for the console."""
         t0 = time.perf_counter()
-        await self.model_name()
-        chunk, frames = await self.orchestrator.act(req.observation, req.return_future)
+        with self.admission.admit():  # 503 at once while the gateway shuts down
+            await self.model_name()
+            chunk, frames = await self.admission.guard(self.orchestrator.act(req.observation, req.return_future))
         if publish and self.settings.publish_actions:
             # The topic carries the chunk without predicted frames: robots never need them and
             # they are ~100x the chunk's size.
@@ -128,17 +132,51 @@ class Gateway:
         return chunk, frames
 
 
-def serve_http(app: FastAPI, **uvicorn_kwargs: Any) -> None:
-    """uvicorn.run, except that SIGTERM/SIGINT also ends the console's event streams at once:
-    uvicorn waits for open responses before shutting down, and an event stream never ends."""
+def serve_http(app: FastAPI, drain_s: float = 2.0, **uvicorn_kwargs: Any) -> None:
+    """uvicorn.run, with a drain first on SIGTERM/SIGINT (services/gateway/admission.py): new
+    requests get 503 at once and every response closes its connection; the server stops as soon as
+    nothing is in flight, or `drain_s` later after answering what is left with 503. The console's
+    event streams end at once (uvicorn waits for open responses, and an event stream never ends).
+    A second signal stops at once."""
     import uvicorn
 
     class Server(uvicorn.Server):
+        drain_until: Optional[float] = None
+        abandon_until: Optional[float] = None
+        drain_signal: int = signal.SIGTERM
+
         def handle_exit(self, sig, frame) -> None:
             gw = getattr(app.state, "gateway", None)
             if gw is not None and gw.console is not None:
                 gw.console.close()
-            super().handle_exit(sig, frame)
+            if gw is None or self.drain_until is not None:  # not started yet, or the second signal
+                super().handle_exit(sig, frame)
+                return
+            gw.admission.drain()
+            self.drain_signal, self.drain_until = sig, time.monotonic() + drain_s
+            log.info("%s: draining (%d request(s) in flight, at most %.1f s)", signal.Signals(sig).name,
+                     gw.admission.inflight, drain_s)
+            # From now on every response closes its connection (uvicorn's lame-duck mode), so no
+            # keep-alive connection is left for a client to send a request into as the socket closes.
+            state = getattr(self, "server_state", None)
+            if state is not None and hasattr(state, "lame_duck"):
+                state.lame_duck = True
+                for conn in list(state.connections):
+                    if hasattr(conn, "retire"):
+                        conn.retire(within=0.0)
+
+        async def on_tick(self, counter: int) -> bool:
+            if self.drain_until is not None and not self.should_exit:
+                adm, now = app.state.gateway.admission, time.monotonic()
+                if adm.inflight == 0 or (self.abandon_until is not None and now >= self.abandon_until):
+                    log.info("drained: stopping (%d request(s) still in flight)", adm.inflight)
+                    super().handle_exit(self.drain_signal, None)
+                elif now >= self.drain_until and self.abandon_until is None:
+                    log.warning("drain: %d request(s) still in flight after %.1f s: answering them with 503",
+                                adm.inflight, drain_s)
+                    adm.abandon()
+                    self.abandon_until = now + 0.5
+            return await super().on_tick(counter)
 
     Server(uvicorn.Config(app, **uvicorn_kwargs)).run()
 
@@ -162,7 +200,8 @@ def create_app(settings: GatewaySettings, openpi: Optional["OpenpiSettings"] = N
                     metrics.requests.labels("zenoh_observation", code).inc()
 
                 gw.observations = ObservationServer(session, asyncio.get_running_loop(),
-                                                    settings.max_observation_bytes, handle, on_error).start()
+                                                    settings.max_observation_bytes, handle, on_error,
+                                                    gw.admission).start()
             app.state.gateway = gw
             app.state.openpi = None
             try:
@@ -201,7 +240,7 @@ def create_app(settings: GatewaySettings, openpi: Optional["OpenpiSettings"] = N
     @app.exception_handler(ProtocolError)
     async def protocol_error(request: Request, exc: ProtocolError) -> Response:
         status = status_of(exc)
-        if exc.envelope.stage is None:  # stage errors were counted where the hop failed
+        if exc.envelope.stage in (None, "gateway"):  # stage errors were counted where the hop failed
             metrics.errors.labels(exc.envelope.code.value, "gateway").inc()
         metrics.requests.labels(request.url.path, str(status)).inc()
         return error_response(request, exc, status)

@@ -7,13 +7,14 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from typing import Any, Awaitable, Callable
+from typing import Any, Awaitable, Callable, Optional
 
-from geact_proto import (OBSERVATION_KEY_TEMPLATE, ProtocolError, ValidationFailure, WireError, action_key,
-                         unpackb)
+from geact_proto import (OBSERVATION_KEY_TEMPLATE, ProtocolError, StageUnavailable, ValidationFailure, WireError,
+                         action_key, unpackb)
 from geact_proto.keys import check_robot_id
 
 from services.drain import DrainedSubscriber
+from services.gateway.admission import Admission
 from services.gateway.request import ActRequest, from_document
 
 log = logging.getLogger("geact.gateway")
@@ -27,9 +28,12 @@ def robot_of(key: str) -> str:
 
 class ObservationServer:
     def __init__(self, session: Any, loop: asyncio.AbstractEventLoop, max_bytes: int,
-                 handle: Callable[[ActRequest], Awaitable[bytes]], on_error: Callable[[BaseException], None]):
+                 handle: Callable[[ActRequest], Awaitable[bytes]], on_error: Callable[[BaseException], None],
+                 admission: Optional[Admission] = None):
+        """`admission`: while it drains (SIGTERM), an observation is refused with a 503 WireError
+        from the receiving thread, without waiting for the event loop (which is about to stop)."""
         self.session, self.loop, self.max_bytes = session, loop, max_bytes
-        self.handle, self.on_error = handle, on_error
+        self.handle, self.on_error, self.admission = handle, on_error, admission
         self._drain = DrainedSubscriber("observations", self._on_sample)
 
     def start(self) -> "ObservationServer":
@@ -47,7 +51,16 @@ class ObservationServer:
         except ValidationFailure:
             log.warning("observation on %s: robot id not usable in a key, dropped", sample.key_expr)
             return
-        asyncio.run_coroutine_threadsafe(self._serve(robot, sample.payload.to_bytes()), self.loop)
+        if self.admission is None or not self.admission.draining:
+            try:
+                asyncio.run_coroutine_threadsafe(self._serve(robot, sample.payload.to_bytes()), self.loop)
+                return
+            except RuntimeError:  # the loop is closed: the gateway is stopping
+                pass
+        err = self.admission.refusal() if self.admission is not None else StageUnavailable(
+            "the gateway is shutting down", stage="gateway")
+        self.on_error(err)
+        self._publish(robot, WireError.from_exception(err).packb())
 
     async def _serve(self, robot: str, payload: bytes) -> None:
         try:
@@ -60,7 +73,10 @@ class ObservationServer:
                 log.exception("observation from %s failed", robot)
             self.on_error(e)
             out = WireError.from_exception(e).packb()
+        self._publish(robot, out)
+
+    def _publish(self, robot: str, payload: bytes) -> None:
         try:
-            self.session.put(action_key(robot), out)
+            self.session.put(action_key(robot), payload)
         except Exception:
             log.exception("could not publish on %s", action_key(robot))

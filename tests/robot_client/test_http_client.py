@@ -54,6 +54,7 @@ def test_server_down_retries_then_says_so(dead_url):
         c.act(_obs())
     assert time.perf_counter() - t >= 0.05 + 0.1  # two backoffs happened
     assert dead_url in str(ei.value) and isinstance(ei.value, ProtocolError)
+    assert ei.value.sent is False  # refused: nothing reached a server, a retry cannot act twice
 
 
 def test_slow_server_times_out(standin):
@@ -61,6 +62,7 @@ def test_slow_server_times_out(standin):
         with pytest.raises(ServerUnreachable, match="timed out") as ei:
             c.act(_obs())
         assert ei.value.envelope.code == StageTimeout.code
+        assert ei.value.sent is True and ei.value.__cause__ is not None  # it may have been served
 
 
 def test_geact_proto_does_not_import_httpx():

@@ -59,6 +59,24 @@ def test_query_failure_modes_are_typed():
     assert replica_key("idm", "w1") == "geact/v1/stages/idm/w1"
 
 
+def test_zenoh_client_is_refused_at_once_without_a_gateway():
+    """Pub/sub cannot refuse: the client checks that someone subscribes to its observation key
+    before it puts, so a robot learns in ~1 s that no gateway listens instead of waiting out its
+    timeout (and knows nothing was sent)."""
+    from geact_proto import Observation
+    from geact_proto.client import ServerUnreachable, ZenohPolicyClient
+
+    ep = endpoint(free_port())
+    obs = Observation(embodiment="aloha", instruction="stack the cups", state=np.zeros(14, np.float32),
+                      images={v: frame(i) for i, v in enumerate(("top", "left_wrist", "right_wrist"))})
+    with open_session(ZenohSettings(listen=(ep,))):  # a peer is there, but no gateway subscribes
+        with ZenohPolicyClient(ep, timeout=30.0, robot_id="lonely") as client:
+            t0 = time.monotonic()
+            with pytest.raises(ServerUnreachable, match="no gateway subscribes") as e:
+                client.act(obs)
+            assert time.monotonic() - t0 < 5.0 and e.value.sent is False and e.value.envelope.stage == "gateway"
+
+
 # --------------------------------------------------------------------------- batching
 
 def test_batcher_groups_compatible_requests_fifo():

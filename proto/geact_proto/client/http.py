@@ -24,7 +24,16 @@ MSGPACK = "application/msgpack"
 
 
 class ServerUnreachable(StageUnavailable):
-    """No HTTP answer at all (refused, DNS, timeout) after every retry."""
+    """No answer at all (refused, DNS, timeout, the connection closed) after every retry.
+
+    `sent`: whether the request may have reached a server (False: the connection was refused, or
+    no gateway was subscribed, so nothing was sent and a retry cannot act twice)."""
+
+    sent = True
+
+    def __init__(self, message: str, *, sent: bool = True, **kw: Any):
+        super().__init__(message, **kw)
+        self.sent = sent
 
 
 class HttpPolicyClient:
@@ -92,10 +101,12 @@ class HttpPolicyClient:
                 if attempt < self.retries:
                     time.sleep(self.backoff_s * (2 ** attempt))
         kind = "timed out" if isinstance(last, httpx.TimeoutException) else "refused or unreachable"
+        sent = not isinstance(last, (httpx.ConnectError, httpx.ConnectTimeout, httpx.PoolTimeout))
         raise ServerUnreachable(
             f"GE-Act server at {self.base_url} {kind} ({type(last).__name__}: {last}) after "
             f"{self.retries + 1} attempt(s) with {self.timeout:g} s timeout; is the gateway running?",
-            stage="gateway", code=ErrorCode.TIMEOUT if kind == "timed out" else ErrorCode.UNAVAILABLE)
+            stage="gateway", code=ErrorCode.TIMEOUT if kind == "timed out" else ErrorCode.UNAVAILABLE,
+            sent=sent) from last
 
     def _decode(self, reply) -> Any:
         ctype = reply.headers.get("content-type", "")

@@ -1,0 +1,3 @@
+from services.soak.cli import main
+
+main()

@@ -1,0 +1,51 @@
+"""The soak harness in the suite: `geact serve --preset debug` on loopback, 2 simulated robots
+(one HTTP, one Zenoh; MuJoCo observations) for 30 s, one chaos kill (SIGKILL, restart 1 s later),
+then SIGTERM to `geact serve` while both still ask. One run (~70 s on 2 idle cores, most of it
+the processes importing torch), two tests reading its report. Invariants only: the timings are
+the report's (`timing_violations`) and mean something only on an idle machine."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.soak import ChaosSettings, SoakSettings, StackSettings, run_soak
+
+pytestmark = pytest.mark.timeout(1200)  # a loaded machine imports torch in minutes, not seconds
+
+
+@pytest.fixture(scope="module")
+def soak(tmp_path_factory):
+    s = SoakSettings(robots=2, minutes=0.5, transport="mixed", pool=4, seed=1,
+                     chaos=ChaosSettings(first_after_s=4.0, every_s=10.0, pause_s=1.0, max_kills=1, seed=1),
+                     stack=StackSettings(preset="debug", stage_timeout_s=3.0,
+                                         log_dir=str(tmp_path_factory.mktemp("soak-logs"))))
+    return run_soak(s)
+
+
+def test_soak_with_a_chaos_kill_keeps_its_invariants(soak):
+    assert soak["kills"] == 1 and soak["chaos"][0]["token_back_s"] is not None, soak["chaos"]
+    assert set(soak["by_transport"]) == {"http", "zenoh"}
+    assert all(v["requests"] > 0 for v in soak["by_transport"].values())
+    assert soak["ok"] > 0 and soak["latency_ms"]["p50"] is not None
+    # Cross-talk: every reply and every chunk on a robot's action topic is that robot's.
+    assert soak["misrouted"] == 0 and soak["crosstalk"]["replies_checked"] >= soak["ok"], soak["crosstalk"]
+    assert soak["crosstalk"]["topic_chunks"] > 0
+    # One replica per kind: failures only during the victim's outage, each a 503 naming one of its stages.
+    kill = soak["chaos"][0]
+    stages = {"grounding": {"grounding"}, "svp": {"encode", "plan", "decode"}, "idm": {"idm"}}[kill["kind"]]
+    assert set(kill["failed_stages"]) <= stages and kill["failed"] == soak["errors"], (kill, soak["errors_by_code"])
+    assert set(soak["errors_by_code"]) <= {"unavailable", "timeout"}, soak["errors_by_code"]
+    assert all(v["start"] and v["end"] for v in soak["rss_mb"].values()), soak["rss_mb"]
+    assert not soak["violations"], soak["violations"]
+
+
+def test_sigterm_under_load_leaves_nothing_and_drops_nothing(soak):
+    s = soak["shutdown"]
+    assert s["launcher_rc"] == 0, s
+    assert not s["orphans"] and not s["late"], s  # every child gone within its grace period
+    assert set(s["children_own_sigterm_to_exit_s"]) >= {"gateway", "grounding-0", "svp-0", "idm-0"} - {
+        soak["chaos"][0]["victim"]}, s
+    after = s["requests_after_sigterm"]
+    assert after["dropped"] == 0 and after["other_error"] == 0, s  # answered, or refused with 503
+    assert sum(after.values()) > 0, s  # the robots were still asking
+    assert soak["passed"], soak["violations"]
