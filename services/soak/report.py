@@ -88,7 +88,8 @@ def chaos_findings(kills, results, monitor, stage_timeout_s: float, t0: float, e
     for r in results:
         if r.outcome == "ok":
             continue
-        hit = [(k, a, b, tok) for k, a, b, tok in windows if r.start <= b and r.end >= a]
+        # The latest kill before the call ended: outages may overlap (a grace runs past the next kill).
+        hit = [(k, a, b, tok) for k, a, b, tok in reversed(windows) if r.start <= b and r.end >= a]
         what = f"{_code(r)} (stage {r.stage}) from {r.robot} at {r.start - t0:.2f} s"
         if not hit:
             bad.append(f"failure outside every chaos outage: {what}: {r.message[:160]}")

@@ -85,15 +85,14 @@ def run_soak(s: SoakSettings, progress: Optional[Progress] = None) -> dict:
         if chaos is not None:
             chaos.stop()
         stack.sample_rss(final=True)
-        shutdown = None
         if s.sigterm:
             note("SIGTERM to geact serve under load", 1.0, {})
             shutdown = stack.sigterm(GRACE_S)
             time.sleep(AFTER_SIGTERM_S)
             fleet.halt(timeout)
-        else:
+        else:  # the same checks, on an idle stack
             fleet.halt(timeout)
-            stack.sigterm(GRACE_S)
+            shutdown = stack.sigterm(GRACE_S)
         stack.stop_replacements(GRACE_S)
         monitor.stop()
         monitor_view = monitor

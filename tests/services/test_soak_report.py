@@ -82,6 +82,13 @@ def test_one_replica_outage_allows_503s_naming_the_stage_only():
     assert rows[0]["recovery_s"] == 0.5 and not slow  # the last outage failure began 0.5 s after the token
 
 
+def test_a_failure_belongs_to_the_latest_kill_before_it():
+    second = Kill("idm-0#2", "idm", 8, at=22.0, survivors=0, restarted_at=23.0, replacement="idm-0#3", ready_at=30.0,
+                  worker_id="w3")
+    rows, bad, slow = report.chaos_findings([kill(), second], [fail("a", 22.5)], FakeMonitor(), 3.0, 0.0, 40.0)
+    assert not bad and [r["failed"] for r in rows] == [0, 1]
+
+
 def test_a_surviving_replica_means_no_failure_at_all():
     rows, bad, _ = report.chaos_findings([kill(survivors=1)], [fail("a", 10.5)], FakeMonitor(), 3.0, 0.0, 40.0)
     assert len(bad) == 1 and "survived" in bad[0]
