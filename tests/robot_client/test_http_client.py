@@ -56,6 +56,7 @@ def test_server_down_retries_the_connection_then_says_so(dead_url):
     assert 0.5 <= time.perf_counter() - t < 3.0
     assert dead_url in str(ei.value) and isinstance(ei.value, ProtocolError)
     assert ei.value.envelope.code == StageUnavailable.code
+    assert ei.value.sent is False  # refused: nothing reached a server, a retry cannot act twice
 
 
 def test_slow_server_times_out_once_not_retried(standin):
@@ -67,6 +68,7 @@ def test_slow_server_times_out_once_not_retried(standin):
             c.act(_obs())
         assert time.perf_counter() - t < 1.5  # 4 x 0.5 s (+ backoff) if read timeouts were retried
         assert ei.value.envelope.code == StageTimeout.code
+        assert ei.value.sent is True and ei.value.__cause__ is not None  # it may have been served
 
 
 def test_client_arguments_are_checked():

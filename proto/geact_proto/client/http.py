@@ -31,7 +31,16 @@ MSGPACK = "application/msgpack"
 
 class ServerUnreachable(StageUnavailable):
     """No HTTP answer: refused or unreachable after every connection attempt, or no reply within
-    the timeout (not retried)."""
+    the timeout (not retried).
+
+    `sent`: whether the request may have reached a server (False: the connection was refused, or
+    no gateway was subscribed, so nothing was sent and a retry cannot act twice)."""
+
+    sent = True
+
+    def __init__(self, message: str, *, sent: bool = True, **kw: Any):
+        super().__init__(message, **kw)
+        self.sent = sent
 
 
 class HttpPolicyClient:
@@ -107,7 +116,7 @@ class HttpPolicyClient:
             raise ServerUnreachable(
                 f"GE-Act server at {self.base_url} refused or unreachable ({type(exc).__name__}: {exc}) after "
                 f"{self.retries + 1} connection attempt(s) of at most {self.connect_timeout:g} s; is the gateway "
-                f"running?", stage="gateway", code=ErrorCode.UNAVAILABLE) from None
+                f"running?", stage="gateway", code=ErrorCode.UNAVAILABLE, sent=False) from None
         except httpx.TimeoutException as exc:
             raise ServerUnreachable(
                 f"GE-Act server at {self.base_url} timed out ({type(exc).__name__}) after {self.timeout:g} s; "
