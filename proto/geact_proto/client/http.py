@@ -116,16 +116,16 @@ class HttpPolicyClient:
             raise ServerUnreachable(
                 f"GE-Act server at {self.base_url} refused or unreachable ({type(exc).__name__}: {exc}) after "
                 f"{self.retries + 1} connection attempt(s) of at most {self.connect_timeout:g} s; is the gateway "
-                f"running?", stage="gateway", code=ErrorCode.UNAVAILABLE, sent=False) from None
+                f"running?", stage="gateway", code=ErrorCode.UNAVAILABLE, sent=False) from exc
         except httpx.TimeoutException as exc:
             raise ServerUnreachable(
                 f"GE-Act server at {self.base_url} timed out ({type(exc).__name__}) after {self.timeout:g} s; "
                 f"not retried (the caller asks again with a fresh observation); is the gateway running?",
-                stage="gateway", code=ErrorCode.TIMEOUT) from None
+                stage="gateway", code=ErrorCode.TIMEOUT) from exc
         except httpx.TransportError as exc:  # dropped mid-request: the server may have acted on it
             raise ServerUnreachable(
                 f"GE-Act server at {self.base_url} dropped the connection ({type(exc).__name__}: {exc}); "
-                f"not retried; is the gateway running?", stage="gateway", code=ErrorCode.UNAVAILABLE) from None
+                f"not retried; is the gateway running?", stage="gateway", code=ErrorCode.UNAVAILABLE) from exc
 
     def _decode(self, reply) -> Any:
         ctype = reply.headers.get("content-type", "")
