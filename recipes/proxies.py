@@ -20,20 +20,15 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from geact_proto import get_embodiment
 
 from geact_server.data import TrainingData, collate, open_sources
+from geact_server.normalization import arm_joint_mask
 from geact_server.objectives.action_flow import sample_actions
 from geact_server.policy import Policy
 from geact_server.training.stages import encode_clip
-
-
-def _gripper_dims(embodiment: str) -> list[int]:
-    spec = get_embodiment(embodiment)
-    return [i for i, n in enumerate(spec.joint_names) if "gripper" in n]
 
 
 @torch.no_grad()
@@ -48,8 +43,8 @@ def proxies(checkpoint: str, data: list[str], every: int = 15, batch: int = 4, s
     ds = TrainingData(sources, "cotrain", policy.cfg.schedule, policy.norm, policy.cfg.embodiments, seed=seed)
     rows = [r for r in range(len(ds)) if int(ds.index[r, 2]) % every == 0]
     n_exec, dof = policy.cfg.schedule.execute_n, spec.dof
-    grip = _gripper_dims(emb)
-    arm = [i for i in range(dof) if i not in grip]
+    is_arm = arm_joint_mask(emb)[:dof].bool()  # the same split as delta-joint actions
+    arm, grip = is_arm.nonzero()[:, 0].tolist(), (~is_arm).nonzero()[:, 0].tolist()
     gen = torch.Generator().manual_seed(seed)
     err = {k: [] for k in ("recorded", "planned", "zeros", "hold")}
     lat = {"planned": [], "planned_wrong_instruction": [], "copy": []}
@@ -100,7 +95,6 @@ def main() -> None:
     ap.add_argument("--noise-scale", type=float, default=1.0, help="IDM starting-noise scale (1: as served)")
     ap.add_argument("--out", help="write the figures here as JSON too")
     a = ap.parse_args()
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     res = proxies(a.checkpoint, a.data, every=a.every, noise_scale=a.noise_scale)
     text = json.dumps(res, indent=2)
     print(text)
