@@ -59,8 +59,12 @@ def bench(preset: str = typer.Option("small", help=PRESET_HELP, callback=_preset
           euler_steps: int = typer.Option(50, min=1, help="steps of the multi-step baseline"),
           train: bool = typer.Option(True, help="also time one training step at batch 8"),
           threads: Optional[int] = typer.Option(None, help="torch threads (default: torch's choice)"),
+          runtime: str = typer.Option("eager,idm-kv-cache,default,compiled",
+                                      help="comma-separated runtimes (geact_server/runtime.py) timed side by "
+                                           "side, each against the first; '' skips"),
           as_json: bool = typer.Option(False, "--json")) -> None:
-    """In-process latency per stage, one-step vs multi-step SVP, fp32 vs bf16, memory, train steps."""
+    """In-process latency per stage, one-step vs multi-step SVP, fp32 vs bf16, memory, train steps,
+    and the runtimes (KV cache, grounding cache, channels-last, torch.compile) side by side."""
     from rich.progress import Progress
 
     from geact_server.bench import DTYPES, cpu_has_fast_bf16, run_bench
@@ -72,11 +76,22 @@ def bench(preset: str = typer.Option("small", help=PRESET_HELP, callback=_preset
     if "bf16" in dtypes and not cpu_has_fast_bf16() and not as_json:
         console.print("[yellow]note: this CPU has neither AMX nor AVX512-BF16; bf16 autocast is emulated "
                       "and is expected to be much slower than fp32 here.[/yellow]")
+    from geact_server.bench_runtime import bench_runtimes
+    from geact_server.runtime import RUNTIMES
+
+    runtimes = [r.strip() for r in runtime.split(",") if r.strip()]
+    for r in runtimes:
+        if r not in RUNTIMES:
+            raise typer.BadParameter(f"expected names from {RUNTIMES.names()}, got {r!r}", param_hint="--runtime")
     with Progress(console=Console(stderr=True), transient=True) as prog:
         task = prog.add_task(f"bench {preset}", total=repeats * len(dtypes))
         results = run_bench(preset, dtypes, repeats, euler_steps, train, threads, lambda: prog.advance(task))
+        side = None
+        if runtimes:
+            task = prog.add_task(f"runtimes {','.join(runtimes)} (compiling first)", total=repeats)
+            side = bench_runtimes(preset, runtimes, repeats, lambda n: prog.advance(task, n))
     if as_json:
-        typer.echo(json.dumps(results))
+        typer.echo(json.dumps({"dtypes": results, "runtimes": side}))
         return
     for r in results:
         t = Table(title=f"preset {r['preset']}, {r['dtype']}, {r['threads']} threads")
@@ -94,6 +109,24 @@ def bench(preset: str = typer.Option("small", help=PRESET_HELP, callback=_preset
             console.print(f"train step at batch {r['train_batch']}: SVP MeanFlow {ts['svp']:.0f} ms "
                           f"(plain flow matching {ts['svp_flow_matching']:.0f} ms, ratio "
                           f"{r['svp_meanflow_vs_flow_matching']}x), IDM {ts['idm']:.0f} ms")
+    if side:
+        _print_runtimes(side)
+
+
+def _print_runtimes(side: dict) -> None:
+    t = Table(title=f"preset {side['preset']}: runtimes side by side ({side['repeats']} calls each, "
+                    f"interleaved in bursts of 5, fp32, p50 ms)")
+    for col in ("runtime", "grounding", "encode", "svp", "idm", "total", "p90", f"vs {side['baseline']}",
+                "max |action diff|", "warm-up s"):
+        t.add_column(col, justify="left" if col == "runtime" else "right")
+    for name, r in side["runtimes"].items():
+        p = r["p50_ms"]
+        t.add_row(name, *(f"{p[k]:.1f}" for k in ("grounding", "encode", "svp", "idm", "total")),
+                  f"{r['p90_total_ms']:.1f}", f"{r['speedup']:.2f}x", f"{r['max_abs_action_diff']:.1e}",
+                  f"{r['warmup_s']:.1f}")
+    console.print(t)
+    for name, why in side["unavailable"].items():
+        console.print(f"[yellow]{name}: not measured ({why})[/yellow]")
 
 
 def demo(preset: str = typer.Option("small", help=PRESET_HELP, callback=_preset),

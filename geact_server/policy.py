@@ -10,7 +10,7 @@ import time
 import uuid
 from contextlib import nullcontext
 from pathlib import Path
-from typing import TYPE_CHECKING, Collection, Optional, Sequence
+from typing import TYPE_CHECKING, Callable, Collection, Optional, Sequence
 
 import numpy as np
 import torch
@@ -22,6 +22,7 @@ from geact_server.checkpoint import STORED, CheckpointError, read_checkpoint, wr
 from geact_server.normalization import NormStats
 from geact_server.objectives.action_flow import sample_actions
 from geact_server.presets import PolicyConfig, get_preset
+from geact_server.runtime import GroundingCache, RuntimeOptions, get_runtime
 from geact_server.sampling import one_step
 
 if TYPE_CHECKING:
@@ -69,7 +70,56 @@ class Policy(nn.Module):
             setattr(self, comp, (given or _component(comp, cfg)) if comp in components else None)
         self.norm = norm or {name: NormStats.identity() for name in cfg.embodiments}
         self.autocast_dtype: Optional[torch.dtype] = None  # e.g. torch.bfloat16 for inference
+        self.runtime = RuntimeOptions()
+        self._grounding_cache: Optional[GroundingCache] = GroundingCache(self.runtime.grounding_cache)
+        self._compiled: dict[str, Callable] = {}  # stage core -> torch.compile'd core (runtime `compiled`)
         self.eval()
+
+    def set_runtime(self, runtime: "str | RuntimeOptions") -> "Policy":
+        """How this policy runs (geact_server/runtime.py): never what it computes. Compiling is
+        one-way for this object (build a fresh Policy to compare eager and compiled)."""
+        opts = get_runtime(runtime)
+        if self.runtime.compile and not opts.compile:
+            raise ValueError("Policy.set_runtime: a compiled policy cannot be un-compiled; load it again")
+        if self.coae is not None:
+            self.coae.to(memory_format=torch.channels_last if opts.channels_last else torch.contiguous_format)
+        if opts.compile and not self.runtime.compile:
+            # Whole stage computations, not single blocks: one graph per stage removes most of the
+            # per-op dispatch that dominates these small networks on CPU (measured in `geact bench`:
+            # the 5-step IDM loop went 2.2x faster compiled whole, 1.2x compiled per block).
+            # dynamic=True: a worker's batch size and the instruction's token count vary per call,
+            # and a recompile mid-serving would stall a request by tens of seconds.
+            self._compiled = {name: torch.compile(fn, dynamic=True) for name, fn in
+                              (("encode", self._encode_core), ("decode", self._decode_core),
+                               ("plan", self._plan_core), ("act", self._act_core))}
+        self._grounding_cache = GroundingCache(opts.grounding_cache) if opts.grounding_cache else None
+        self.runtime = opts
+        return self
+
+    def warm_up(self, batches: Sequence[int] = (1, 2)) -> float:
+        """Run every built stage on zeros at these batch sizes; returns seconds. With runtime
+        `compiled` this is where compiling happens, so a worker does it before it declares itself
+        live instead of inside a request's stage timeout (two sizes: the dynamic-shape graph)."""
+        from geact_server.models.vlm import GroundingOutput
+
+        t0 = time.perf_counter()
+        c = self.cfg
+        h, w = c.coae.image_size
+        lat = (c.svp.views, c.idm.tokens_per_frame, c.idm.latent_channels)
+        for b in batches:
+            cur = torch.zeros(b, lat[0], 1, *lat[1:])
+            if self.coae is not None:
+                cur = self.encode(torch.zeros(b, c.svp.views, h, w, 3, dtype=torch.uint8))
+                self.decode(torch.zeros(b, lat[0], c.svp.frames - c.svp.cond_frames, *lat[1:]))
+            fut = torch.zeros(b, lat[0], c.svp.frames - c.svp.cond_frames, *lat[1:])
+            if self.svp is not None:
+                mask = torch.zeros(b, c.vlm.text_window, dtype=torch.bool)
+                mask[:, :4] = True
+                states = torch.zeros(b, c.svp.vlm_states, c.vlm.text_window, c.svp.vlm_dim)
+                fut = self.plan(cur, GroundingOutput(states, mask))
+            if self.idm is not None:
+                self.act(cur, fut, torch.zeros(b, c.idm.action_dim), [c.embodiments[0]] * b)
+        return time.perf_counter() - t0
 
     # -- construction -----------------------------------------------------------------------
 
@@ -146,6 +196,8 @@ class Policy(nn.Module):
     @torch.no_grad()
     def ground(self, head_images: torch.Tensor, instructions: Sequence[str]) -> "GroundingOutput":
         """Stage `grounding`: uint8 [B, H, W, 3] head views + instructions -> VLM text-span states."""
+        if self._grounding_cache is not None and not self.vlm.sees_image:
+            return self._grounding_cache.ground(self.vlm, head_images.to(self.device), list(instructions))
         return self.vlm(head_images.to(self.device), list(instructions))
 
     @torch.no_grad()
@@ -153,17 +205,24 @@ class Policy(nn.Module):
         """Stage `encode`: uint8 [B, V, H, W, 3] -> current latents o [B, V, 1, N, C]."""
         b, v = frames.shape[:2]
         with self._autocast():
-            tokens = self.coae.encode_uint8(frames.reshape(b * v, *frames.shape[2:]).to(self.device))
+            # the views of every request in one CoAE call: [B*V, H, W, 3]
+            tokens = self._core("encode")(frames.reshape(b * v, *frames.shape[2:]).to(self.device))
         return tokens.float().reshape(b, v, 1, *tokens.shape[1:])
 
     @torch.no_grad()
     def plan(self, current: torch.Tensor, grounding: "GroundingOutput",
              generator: Optional[torch.Generator] = None) -> torch.Tensor:
         """Stage `plan`: one SVP pass at (r, t) = (0, 1) (eq. 17) -> future latents [B, V, 6, N, C]."""
+        cfg = self.cfg.svp
+        current = current.to(self.device)
+        b, v, _, n, c = current.shape
+        # drawn here, not inside the compiled core, so eager and compiled runs see the same noise
+        noise = torch.randn((b, v, cfg.frames - cfg.cond_frames, n, c), device=current.device, dtype=current.dtype,
+                            generator=generator)
         with self._autocast():
             ctx, mask = self.svp.context(grounding.states.to(self.device), grounding.mask.to(self.device))
-            z = one_step(self.svp, current.to(self.device), ctx, mask, generator=generator)
-        return z[:, :, self.cfg.svp.cond_frames:].float()
+            z = self._core("plan")(current, ctx, mask, noise)
+        return z[:, :, cfg.cond_frames:].float()
 
     @torch.no_grad()
     def act(self, current: torch.Tensor, future: torch.Tensor, state: torch.Tensor, embodiments: Sequence[str],
@@ -173,19 +232,41 @@ class Policy(nn.Module):
         norms = [self.norm[e] for e in embodiments]
         s = torch.stack([n.normalize_state(st) for n, st in zip(norms, state.float().cpu())]).to(self.device)
         ids = torch.tensor([self.cfg.embodiment_id(e) for e in embodiments], device=self.device)
+        icfg = self.idm.cfg
+        noise = torch.randn(s.shape[0], icfg.action_tokens, icfg.action_dim, device=s.device, generator=generator)
         with self._autocast():
-            ctx = self.idm.visual_context(current.to(self.device), future.to(self.device))
-            a = sample_actions(self.idm, s, ids, ctx, steps=self.cfg.idm_steps, generator=generator)
+            a = self._core("act")(current.to(self.device), future.to(self.device), s, ids, noise)
         a = torch.stack([n.denormalize_actions(x, st) for n, x, st in zip(norms, a.float().cpu(), state.float().cpu())])
         d = self.cfg.idm.dense
         return a[:, :d], a[:, d:]
+
+    # -- stage cores: tensors in, tensors out, no randomness (what `compiled` compiles) ----------
+
+    def _core(self, name: str) -> Callable:
+        return self._compiled.get(name) or getattr(self, f"_{name}_core")
+
+    def _encode_core(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.coae.encode_uint8(frames)
+
+    def _decode_core(self, tokens: torch.Tensor) -> torch.Tensor:
+        return self.coae.decode_uint8(tokens)
+
+    def _plan_core(self, current: torch.Tensor, ctx: torch.Tensor, mask: torch.Tensor,
+                   noise: torch.Tensor) -> torch.Tensor:
+        return one_step(self.svp, current, ctx, mask, noise=noise)
+
+    def _act_core(self, current: torch.Tensor, future: torch.Tensor, state: torch.Tensor, ids: torch.Tensor,
+                  noise: torch.Tensor) -> torch.Tensor:
+        ctx = self.idm.visual_context(current, future)
+        return sample_actions(self.idm, state, ids, ctx, steps=self.cfg.idm_steps, noise=noise,
+                              cache_context=self.runtime.idm_kv_cache)
 
     @torch.no_grad()
     def decode(self, latents: torch.Tensor) -> torch.Tensor:
         """Stage `decode`: latents [..., N, C] -> uint8 frames [..., H, W, 3] (for inspection)."""
         lead = latents.shape[:-2]
         with self._autocast():
-            frames = self.coae.decode_uint8(latents.reshape(-1, *latents.shape[-2:]).to(self.device))
+            frames = self._core("decode")(latents.reshape(-1, *latents.shape[-2:]).to(self.device))
         return frames.reshape(*lead, *frames.shape[1:]).cpu()
 
     # -- whole request -----------------------------------------------------------------------

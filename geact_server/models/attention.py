@@ -69,11 +69,19 @@ class Attention(nn.Module):
         self.q_norm = nn.RMSNorm(self.head_dim, eps=1e-6) if qk_norm else nn.Identity()
         self.k_norm = nn.RMSNorm(self.head_dim, eps=1e-6) if qk_norm else nn.Identity()
 
+    def keys_values(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """context [B, S, Dkv] -> (k, v) [B, H, S, Dh], k already RMS-normed: what a caller that
+        attends to the same context many times (the IDM's Euler steps) computes once."""
+        b, s, _ = context.shape
+        k, v = self.kv(context).view(b, s, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        return self.k_norm(k), v
+
     def forward(self, x: torch.Tensor, context: Optional[torch.Tensor] = None,
-                key_mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+                key_mask: Optional[torch.Tensor] = None,
+                kv: Optional[tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
+        """`kv`: `keys_values(context)` computed earlier; then `context` is not read."""
         b, n, _ = x.shape
-        ctx = x if context is None else context
         q = self.q(x).view(b, n, self.heads, self.head_dim).transpose(1, 2)  # [B,H,N,Dh]
-        k, v = self.kv(ctx).view(b, ctx.shape[1], 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        y = attention(self.q_norm(q), self.k_norm(k), v, key_mask)  # [B,H,N,Dh]
+        k, v = kv if kv is not None else self.keys_values(x if context is None else context)
+        y = attention(self.q_norm(q), k, v, key_mask)  # [B,H,N,Dh]
         return self.out(y.transpose(1, 2).reshape(b, n, -1))

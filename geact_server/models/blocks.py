@@ -78,11 +78,13 @@ class AdaLNSingleBlock(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, dim))
         self.table = nn.Parameter(torch.randn(6, dim) / dim**0.5)
 
-    def forward(self, x: torch.Tensor, mod: torch.Tensor, context: torch.Tensor,
-                ctx_mask: Optional[torch.Tensor] = None, attn_groups: int = 1) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, mod: torch.Tensor, context: Optional[torch.Tensor],
+                ctx_mask: Optional[torch.Tensor] = None, attn_groups: int = 1,
+                cross_kv: Optional[tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
         """x [B, L, D]; mod [B, G, 6D]; context [B, S, Dc]. `attn_groups` > 1 splits the
         sequence into that many independent self-attention groups ([B*G, L/G, D]: per-view
-        attention) while cross-attention always sees the whole sequence against one context."""
+        attention) while cross-attention always sees the whole sequence against one context.
+        `cross_kv`: `self.cross.keys_values(context)` computed once for several calls."""
         b, l, d = x.shape
         shift1, scale1, gate1, shift2, scale2, gate2 = (mod + self.table.flatten()).chunk(6, dim=-1)
         h = modulate(self.norm1(x), shift1, scale1)
@@ -91,7 +93,7 @@ class AdaLNSingleBlock(nn.Module):
         else:
             h = self.attn(h)
         x = x + gated(h, gate1)
-        x = x + self.cross(self.norm2(x), context, ctx_mask)
+        x = x + self.cross(self.norm2(x), context, ctx_mask, kv=cross_kv)
         x = x + gated(self.mlp(modulate(self.norm3(x), shift2, scale2)), gate2)
         return x
 

@@ -9,6 +9,7 @@ enter through adaLN-single. The IDM never sees the instruction (section 3.4.1).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Optional
 
 import torch
 from torch import nn
@@ -96,14 +97,35 @@ class IDM(nn.Module):
                              f"{cfg.tokens_per_frame}, {cfg.latent_channels}], got {list(z.shape)}")
         return z.reshape(z.shape[0], -1, z.shape[-1]) + self.ctx_pos
 
+    def condition(self, state: torch.Tensor, embodiment: torch.Tensor, ctx: torch.Tensor,
+                  cache_kv: bool = True) -> "IDMCondition":
+        """What every flow step of one chunk shares: the proprio token, the embodiment embedding and
+        (`cache_kv`) each block's cross-attention keys/values of the visual context. The 5 Euler
+        steps (App. B.6) re-read the same latents, so projecting them once saves 4 of 5 K/V passes."""
+        kv = [blk.cross.keys_values(ctx) for blk in self.blocks] if cache_kv else None
+        return IDMCondition(self.state_mlp(state)[:, None], self.embodiment(embodiment), ctx, kv)
+
+    def velocity(self, a_t: torch.Tensor, t: torch.Tensor, c: "IDMCondition") -> torch.Tensor:
+        """a_t [B, 54, 32] noised actions, t [B] -> velocity [B, 54, 32] (eq. 18)."""
+        x = torch.cat([c.state_token, self.a_in(a_t) + self.a_pos], dim=1)  # [B, 55, D]
+        cond = (self.t_embed(t) + c.embodiment)[:, None]  # [B, 1, D]
+        mod = self.ada(cond)  # [B, 1, 6D]
+        for i, blk in enumerate(self.blocks):
+            x = blk(x, mod, c.ctx, cross_kv=c.cross_kv[i] if c.cross_kv is not None else None)
+        return self.out(x[:, 1:], cond)  # drop the proprio token: [B, 54, 32]
+
     def forward(self, a_t: torch.Tensor, t: torch.Tensor, state: torch.Tensor, embodiment: torch.Tensor,
                 ctx: torch.Tensor) -> torch.Tensor:
         """a_t [B, 54, 32] noised actions, t [B], state [B, 32], embodiment [B] long,
         ctx [B, V*7*N, C] from `visual_context` -> velocity [B, 54, 32] (eq. 18)."""
-        x = self.a_in(a_t) + self.a_pos  # [B, 54, D]
-        x = torch.cat([self.state_mlp(state)[:, None], x], dim=1)  # [B, 55, D]
-        cond = (self.t_embed(t) + self.embodiment(embodiment))[:, None]  # [B, 1, D]
-        mod = self.ada(cond)  # [B, 1, 6D]
-        for blk in self.blocks:
-            x = blk(x, mod, ctx)
-        return self.out(x[:, 1:], cond)  # drop the proprio token: [B, 54, 32]
+        return self.velocity(a_t, t, self.condition(state, embodiment, ctx, cache_kv=False))
+
+
+@dataclass
+class IDMCondition:
+    """IDM.condition's output; `cross_kv` is None when the blocks project `ctx` themselves."""
+
+    state_token: torch.Tensor  # [B, 1, D]
+    embodiment: torch.Tensor  # [B, D]
+    ctx: torch.Tensor  # [B, V*7*N, C]
+    cross_kv: Optional[list[tuple[torch.Tensor, torch.Tensor]]]  # per block: k, v [B, H, V*7*N, Dh]

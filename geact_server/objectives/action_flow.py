@@ -43,13 +43,16 @@ def action_fm_loss(idm: IDM, actions: torch.Tensor, dim_mask: torch.Tensor, stat
 @torch.no_grad()
 def sample_actions(idm: IDM, state: torch.Tensor, embodiment: torch.Tensor, ctx: torch.Tensor,
                    steps: int = 5, noise: Optional[torch.Tensor] = None,
-                   generator: Optional[torch.Generator] = None) -> torch.Tensor:
-    """Euler from t=1 (pure noise) to 0 with `steps` steps (times 1.0, 0.8, ..., 0.2 for 5)."""
+                   generator: Optional[torch.Generator] = None, cache_context: bool = True) -> torch.Tensor:
+    """Euler from t=1 (pure noise) to 0 with `steps` steps (times 1.0, 0.8, ..., 0.2 for 5).
+    `cache_context`: project the visual context's keys/values once for all steps (IDM.condition;
+    the same numbers, measured side by side in `geact bench`)."""
     cfg = idm.cfg
     b = state.shape[0]
     a = noise if noise is not None else torch.randn(b, cfg.action_tokens, cfg.action_dim, device=state.device,
                                                     generator=generator)
+    cond = idm.condition(state, embodiment, ctx, cache_kv=cache_context)
     for i in range(steps):
         t = torch.full((b,), 1.0 - i / steps, device=state.device)
-        a = a - idm(a, t, state, embodiment, ctx) / steps
+        a = a - idm.velocity(a, t, cond) / steps
     return a  # [B, 54, 32]

@@ -25,13 +25,24 @@ def test_models_wrong_preset_suggests():
 
 def test_bench_json_shape():
     r = runner.invoke(app, ["bench", "--preset", "debug", "--dtype", "fp32", "--repeats", "2",
-                            "--euler-steps", "3", "--no-train", "--json"])
+                            "--euler-steps", "3", "--no-train", "--runtime", "eager,default", "--json"])
     assert r.exit_code == 0, r.output
-    (res,) = json.loads(r.output.strip().splitlines()[-1])
+    out = json.loads(r.output.strip().splitlines()[-1])
+    (res,) = out["dtypes"]
     assert res["preset"] == "debug" and res["dtype"] == "fp32"
     assert set(res["stages"]) == {"grounding", "encode", "svp", "idm", "total"}
     assert {"p50_ms", "p90_ms"} == set(res["stages"]["total"])
     assert res["svp_one_step_speedup"] > 0 and res["peak_rss_mb"] > 0
+    side = out["runtimes"]
+    assert side["baseline"] == "eager" and set(side["runtimes"]) == {"eager", "default"}
+    assert side["runtimes"]["eager"]["speedup"] == 1.0
+    # the same weights and seeds: the runtimes differ in speed, not in actions
+    assert side["runtimes"]["default"]["max_abs_action_diff"] < 1e-4
+
+
+def test_bench_wrong_runtime_names_the_choices():
+    r = runner.invoke(app, ["bench", "--preset", "debug", "--runtime", "eagr"])
+    assert r.exit_code != 0 and "eager" in r.output
 
 
 def test_demo_json():

@@ -50,8 +50,8 @@ def test_sampler_uses_five_euler_steps_from_one():
     torch.manual_seed(0)
     idm = IDM(TINY)
     seen = []
-    orig = idm.forward
-    idm.forward = lambda a, t, *r: (seen.append(t[0].item()), orig(a, t, *r))[1]
+    orig = idm.velocity
+    idm.velocity = lambda a, t, *r: (seen.append(t[0].item()), orig(a, t, *r))[1]
     cur, fut, _, _, state, emb = _batch()
     a = sample_actions(idm, state, emb, idm.visual_context(cur, fut), steps=5)
     assert a.shape == (2, TINY.action_tokens, TINY.action_dim)
