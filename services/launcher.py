@@ -1,15 +1,15 @@
 """`geact serve`: the gateway and every worker as separate OS processes on loopback Zenoh.
 
 The gateway listens on the Zenoh endpoint and every worker connects to it (peer mode, no router
-needed on one machine). Children get PR_SET_PDEATHSIG so they die with the launcher even if it
-is SIGKILLed; on SIGTERM/SIGINT the launcher stops them itself, the gateway first: it refuses new
-requests with 503 and finishes the ones in flight while the workers still serve them; then the
-workers. Each gets SIGTERM, a grace period from that signal, then SIGKILL.
+needed on one machine). Children get PR_SET_PDEATHSIG (set after exec by services.pdeathsig, not
+in a preexec_fn) so they die with the launcher even if it is SIGKILLed; on SIGTERM/SIGINT the
+launcher stops them itself, the gateway first: it refuses new requests with 503 and finishes the
+ones in flight while the workers still serve them; then the workers. Each gets SIGTERM, a grace
+period from that signal, then SIGKILL.
 """
 
 from __future__ import annotations
 
-import ctypes
 import json
 import os
 import signal
@@ -24,6 +24,7 @@ from typing import Optional
 
 from geact_proto import ACTION_KEY_TEMPLATE, OBSERVATION_KEY_TEMPLATE, WORKER_STAGES
 
+from services.pdeathsig import with_pdeathsig
 from services.zconfig import DEFAULT_ENDPOINT
 
 
@@ -74,23 +75,21 @@ class ServeSettings:
             raise ValueError("serve: give exactly one of --preset or --checkpoint")
 
 
-def _pdeathsig() -> None:  # runs in the child between fork and exec
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
 class Stack:
     def __init__(self, s: ServeSettings):
         self.s = s
         self.children: list[tuple[str, subprocess.Popen]] = []
         self.metrics_urls: dict[str, str] = {}  # worker name -> its /metrics (--worker-metrics-port)
         self.sigterm_at: dict[str, float] = {}
+        # name -> the command without the shim: the state file's `args`, what the soak harness re-runs
+        # for a replacement (the shim's line names the launcher as the parent to die with).
+        self.commands: dict[str, list[str]] = {}
 
     def _spawn(self, name: str, args: list[str]) -> None:
         cmd = [sys.executable, "-m", "services.cli", *args]
-        proc = subprocess.Popen(cmd, preexec_fn=_pdeathsig if sys.platform == "linux" else None)
+        # An exec shim, not preexec_fn: nothing of Python runs in the child between fork and exec.
+        proc = subprocess.Popen(with_pdeathsig(cmd))
+        self.commands[name] = cmd
         self.children.append((name, proc))
         print(f"geact serve: started {name} (pid {proc.pid})", flush=True)
 
@@ -116,7 +115,8 @@ class Stack:
     def write_state(self) -> None:
         if self.s.state_file:
             state = {"launcher": os.getpid(), "url": self.url,
-                     "children": [{"name": n, "pid": p.pid, "args": p.args} for n, p in self.children],
+                     "children": [{"name": n, "pid": p.pid, "args": self.commands[n]}
+                                  for n, p in self.children],
                      "worker_metrics": self.metrics_urls,
                      "sigterm_at": self.sigterm_at}  # child name -> time.time() it was sent SIGTERM
             tmp = Path(self.s.state_file + ".tmp")

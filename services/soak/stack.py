@@ -19,7 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
-from services.launcher import _pdeathsig, free_port
+from services.launcher import free_port
+from services.pdeathsig import with_pdeathsig
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -211,9 +212,10 @@ class Stack:
         n = 1 + sum(1 for p in self.procs if p.name.split("#", 1)[0] == base)
         name = f"{base}#{n}"
         err = self._log(name)
+        # Tied to the harness by an exec shim: a preexec_fn here (many threads: robots, monitor, Zenoh)
+        # could deadlock the forked child on a lock another thread held at fork time.
         p = self._spawner.call(lambda: subprocess.Popen(
-            dead.args, cwd=ROOT, stdout=subprocess.PIPE, stderr=err,
-            preexec_fn=_pdeathsig if sys.platform == "linux" else None))
+            with_pdeathsig(dead.args), cwd=ROOT, stdout=subprocess.PIPE, stderr=err))
         proc = Proc(name, dead.kind, p.pid, list(dead.args), popen=p)
         with self._lock:
             self.procs.append(proc)

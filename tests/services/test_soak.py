@@ -10,17 +10,17 @@ import pytest
 
 from services.soak import ChaosSettings, SoakSettings, StackSettings, run_soak
 
-# Opt-in (GEACT_SLOW=1) for now: in one suite run on a loaded machine the chaos victim's
-# replacement never started (no process, empty log) and the harness waited on it for its
-# 600 s restart timeout; until that is understood a hang must not sink `make test`.
-pytestmark = [pytest.mark.timeout(1200), pytest.mark.slow]
+# The harness's own limits (ready 120 s, restart 60 s; 600 s each by default) fail a stuck run
+# with a message well before this one kills it.
+pytestmark = pytest.mark.timeout(360)
 
 
 @pytest.fixture(scope="module")
 def soak(tmp_path_factory):
     s = SoakSettings(robots=2, minutes=0.5, transport="mixed", pool=4, seed=1,
-                     chaos=ChaosSettings(first_after_s=4.0, every_s=10.0, pause_s=1.0, max_kills=1, seed=1),
-                     stack=StackSettings(preset="debug", stage_timeout_s=3.0,
+                     chaos=ChaosSettings(first_after_s=4.0, every_s=10.0, pause_s=1.0, max_kills=1, seed=1,
+                                         restart_timeout_s=60.0),
+                     stack=StackSettings(preset="debug", stage_timeout_s=3.0, ready_timeout_s=120.0,
                                          log_dir=str(tmp_path_factory.mktemp("soak-logs"))))
     return run_soak(s)
 
