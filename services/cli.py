@@ -49,6 +49,18 @@ def _source(preset: Optional[str], checkpoint: Optional[Path]) -> tuple[Optional
     return preset, (str(checkpoint) if checkpoint is not None else None)
 
 
+def _runtime(name: str) -> str:
+    """Checked here, in the launcher, so a misspelt --runtime fails before any worker starts."""
+    from geact_server.registry import UnknownNameError
+    from geact_server.runtime import RUNTIMES
+
+    try:
+        RUNTIMES.get(name)
+    except UnknownNameError as e:
+        raise typer.BadParameter(str(e), param_hint="--runtime") from None
+    return name
+
+
 def _logging(level: str) -> None:
     logging.basicConfig(level=level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
@@ -62,6 +74,8 @@ def serve(
     zenoh_listen: str = typer.Option(DEFAULT_ENDPOINT, help="Zenoh endpoint the gateway listens on"),
     replicas: str = typer.Option("", help="replicas per worker kind, e.g. svp=2,idm=2"),
     torch_threads: int = typer.Option(1, min=1, help="torch threads per worker process"),
+    runtime: str = typer.Option("default", help="how workers run the model: eager, default (IDM K/V cache, "
+                                                "grounding cache), compiled (torch.compile; ~1-2 min to start)"),
     max_batch: int = typer.Option(8, min=1, help="dynamic batching: most requests per model call"),
     max_wait_ms: float = typer.Option(1.0, min=0, help="dynamic batching: hold a lone request this long"),
     stage_timeout: float = typer.Option(10.0, min=0.1, help="seconds per stage hop before 503"),
@@ -84,7 +98,8 @@ def serve(
         raise typer.BadParameter(str(e), param_hint="--replicas") from None
     rc = run_stack(ServeSettings(
         preset=preset, checkpoint=ckpt, http_host=http_host, http_port=http_port, zenoh_listen=zenoh_listen,
-        replicas=reps, torch_threads=torch_threads, max_batch=max_batch, max_wait_ms=max_wait_ms,
+        replicas=reps, torch_threads=torch_threads, runtime=_runtime(runtime), max_batch=max_batch,
+        max_wait_ms=max_wait_ms,
         stage_timeout_s=stage_timeout, ready_timeout_s=ready_timeout, state_file=state_file,
         openpi_port=openpi_port, worker_metrics_port=worker_metrics_port))
     # Every child is reaped by now; interpreter teardown (torch, imported for the preset check)
@@ -107,6 +122,7 @@ def worker(
     max_batch: int = typer.Option(8, min=1),
     max_wait_ms: float = typer.Option(1.0, min=0),
     torch_threads: int = typer.Option(int(os.environ.get("GEACT_TORCH_THREADS", "1")), min=1),
+    runtime: str = typer.Option("default", help="eager, default or compiled (geact_server/runtime.py)"),
     device: str = typer.Option("cpu", help="torch device, e.g. cuda:0"),
     metrics_port: Optional[int] = typer.Option(None, min=0, max=65535, help="serve this worker's Prometheus "
                                                "metrics on GET /metrics at this port (0: any free port); off "
@@ -127,6 +143,7 @@ def worker(
     rc = run_worker(WorkerSettings(
         kind=kind, zenoh=zs, preset=preset, checkpoint=ckpt, seed=seed, worker_id=worker_id,
         batch=BatchSettings(max_batch, max_wait_ms), torch_threads=torch_threads, device=device,
+        runtime=_runtime(runtime),
         metrics_port=metrics_port, metrics_host=metrics_host))
     # Everything is undeclared and the session closed by now; skipping interpreter teardown
     # (torch/transformers/zenoh finalizers) makes the exit immediate and never hangs.

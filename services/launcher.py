@@ -61,6 +61,7 @@ class ServeSettings:
     zenoh_listen: str = DEFAULT_ENDPOINT
     replicas: dict[str, int] = field(default_factory=lambda: parse_replicas(""))
     torch_threads: int = 1
+    runtime: str = "default"
     max_batch: int = 8
     max_wait_ms: float = 1.0
     stage_timeout_s: float = 10.0
@@ -108,7 +109,8 @@ class Stack:
                     metrics = ["--metrics-port", str(port)]
                     self.metrics_urls[f"{kind}-{i}"] = f"http://127.0.0.1:{port}/metrics"
                 self._spawn(f"{kind}-{i}", ["worker", kind, "--connect", s.zenoh_listen, *src,
-                                            "--torch-threads", str(s.torch_threads), "--max-batch", str(s.max_batch),
+                                            "--torch-threads", str(s.torch_threads), "--runtime", s.runtime,
+                                            "--max-batch", str(s.max_batch),
                                             "--max-wait-ms", str(s.max_wait_ms), *metrics])
         self.write_state()
 

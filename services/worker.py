@@ -20,6 +20,7 @@ import logging
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 import uuid
@@ -30,6 +31,7 @@ import msgpack
 
 from geact_proto import (
     DEFAULT_MAX_BYTES,
+    OFF_ACTION_PATH,
     WORKER_STAGES,
     ProtocolError,
     Stage,
@@ -47,6 +49,7 @@ from services.zrpc import health_key, replica_key
 
 log = logging.getLogger("geact.worker")
 WORKER_KINDS = tuple(WORKER_STAGES)
+SIDE_NICE = 19  # niceness of the thread computing stages off the action path (decode)
 
 
 @dataclass(frozen=True)
@@ -60,6 +63,7 @@ class WorkerSettings:
     batch: BatchSettings = field(default_factory=BatchSettings)
     torch_threads: int = 1  # 2-core dev machines are shared: do not let each worker take them all
     device: str = "cpu"
+    runtime: str = "default"  # geact_server/runtime.py: how the model runs (compiled: torch.compile)
     max_request_bytes: int = DEFAULT_MAX_BYTES
     drain_timeout_s: float = 10.0
     metrics_port: Optional[int] = None  # serve GET /metrics here (0: any free port); None: off
@@ -98,7 +102,12 @@ def load_policy(settings: WorkerSettings):
         policy = Policy.from_checkpoint(settings.checkpoint, components=comps)
     else:
         policy = Policy.from_preset(settings.preset, seed=settings.seed, components=comps)
-    return policy.to(settings.device)
+    policy = policy.to(settings.device).set_runtime(settings.runtime)
+    if policy.runtime.compile:
+        # Compile now, before the liveliness token: inside a request it would outlast the stage timeout.
+        log.info("%s: compiling (runtime %s) ...", settings.kind, settings.runtime)
+        log.info("%s: compiled in %.1f s", settings.kind, policy.warm_up())
+    return policy
 
 
 def _reply(query: Any, payload: bytes, meta: dict[str, Any] | None = None) -> None:
@@ -123,6 +132,9 @@ class Worker:
         self.policy = policy if policy is not None else load_policy(settings)
         self.handlers = {s: HANDLERS[s](self.policy) for s in settings.stages}
         self.batcher = Batcher(settings.batch)
+        # Decoding predicted frames is off the action path (the chunk never waits for it), so it
+        # gets its own queue and compute thread: an encode or plan never queues behind a decode.
+        self.side_batcher = Batcher(settings.batch) if any(s in OFF_ACTION_PATH for s in self.handlers) else None
         self._threads: list[threading.Thread] = []
         self._queryables: list[Any] = []
         self._tokens: list[Any] = []
@@ -130,7 +142,7 @@ class Worker:
         self._started = time.time()
         self.metrics = WorkerMetrics(self.worker_id, settings.kind, [s.value for s in settings.stages],
                                      model=getattr(self.policy, "model_name", "unknown"),
-                                     queued=lambda: len(self.batcher))
+                                     queued=lambda: self.queued)
         self.metrics_port: Optional[int] = None
 
     @property
@@ -159,7 +171,9 @@ class Worker:
         hq = session.declare_queryable(health_key(self.worker_id), zenoh.handlers.FifoChannel(64))
         self._queryables.append(hq)
         self._spawn("health", self._health, hq.handler)
-        self._spawn("compute", self._compute)
+        self._spawn("compute", self._compute, self.batcher)
+        if self.side_batcher is not None:
+            self._spawn("compute-side", self._compute, self.side_batcher, SIDE_NICE)
         # Tokens last: the gateway routes here only once every queryable exists.
         self._tokens = [session.liveliness().declare_token(liveliness_key(s, self.worker_id)) for s in self.handlers]
         log.info("worker %s serving %s", self.worker_id, [s.value for s in self.handlers])
@@ -179,10 +193,12 @@ class Worker:
         for q in self._queryables:
             q.undeclare()  # closes the channel: each receiver drains what is queued, then ends
         deadline = time.monotonic() + self.settings.drain_timeout_s
-        receivers = [t for t in self._threads if not t.name.endswith("-compute")]
+        receivers = [t for t in self._threads if "-compute" not in t.name]
         for t in receivers:
             t.join(max(0.0, deadline - time.monotonic()))
-        self.batcher.close()  # compute finishes the in-flight batches, then exits
+        for b in (self.batcher, self.side_batcher):
+            if b is not None:
+                b.close()  # compute finishes the in-flight batches, then exits
         for t in self._threads:
             t.join(max(0.0, deadline - time.monotonic()))
         self.metrics.close()
@@ -222,14 +238,26 @@ class Worker:
                 log.exception("stage %s: request check failed", stage.value)
                 self._error(query, e, stage)
                 continue
-            if self.batcher.closed:  # only after a receiver outlived the drain timeout
+            batcher = self.side_batcher if stage in OFF_ACTION_PATH and self.side_batcher else self.batcher
+            if batcher.closed:  # only after a receiver outlived the drain timeout
                 self._error(query, StageUnavailable(f"worker {self.worker_id} is shutting down", stage=stage.value), stage)
                 continue
-            self.batcher.put(Pending(stage, key, req, query, t_recv))
+            batcher.put(Pending(stage, key, req, query, t_recv))
 
-    def _compute(self) -> None:
+    @property
+    def queued(self) -> int:
+        return len(self.batcher) + (len(self.side_batcher) if self.side_batcher is not None else 0)
+
+    def _compute(self, batcher: Batcher, nice: int = 0) -> None:
+        if nice and sys.platform == "linux":
+            # Linux niceness is per thread: the decode thread yields the cores to the action path
+            # (measured on 2 cores: with equal priority, asking for futures cost each chunk 10-20%).
+            try:
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+            except OSError:
+                log.warning("could not lower the priority of the %s thread", threading.current_thread().name)
         while True:
-            batch = self.batcher.next_batch()
+            batch = batcher.next_batch()
             if batch is None:
                 return
             answered: set[int] = set()
@@ -284,7 +312,7 @@ class Worker:
     def health(self) -> dict[str, Any]:
         return {"worker_id": self.worker_id, "kind": self.settings.kind, "stages": [s.value for s in self.handlers],
                 "model": self.policy.model_name, "pid": os.getpid(), "uptime_s": time.time() - self._started,
-                "served": self.served, "errors": self.errors, "queued": len(self.batcher),
+                "served": self.served, "errors": self.errors, "queued": self.queued,
                 "stopping": self._stopped.is_set()}
 
     def _health(self, channel: Any) -> None:

@@ -46,12 +46,15 @@ from geact_proto.errors import (
 )
 from geact_proto.keys import (
                                ACTION_KEY_TEMPLATE,
+                               FUTURES_KEY_TEMPLATE,
                                KEY_PREFIX,
                                OBSERVATION_KEY_TEMPLATE,
+                               OFF_ACTION_PATH,
                                PIPELINE,
                                WORKER_STAGES,
                                Stage,
                                action_key,
+                               futures_key,
                                liveliness_key,
                                liveliness_selector,
                                observation_key,
@@ -74,6 +77,7 @@ from geact_proto.schemas import (
                                Observation,
                                PlanRequest,
                                PlanResult,
+                               PredictedFrames,
                                StageRequest,
                                StageResult,
                                WireError,
@@ -97,10 +101,11 @@ __all__ = [
     "EMBODIMENT_REGISTRY", "EMBODIMENTS", "Embodiment", "embodiment_names", "get_embodiment", "pad_to_model",
     "unpad",
     # keys
-    "ACTION_KEY_TEMPLATE", "KEY_PREFIX", "OBSERVATION_KEY_TEMPLATE", "PIPELINE", "WORKER_STAGES", "Stage",
-    "action_key", "liveliness_key", "liveliness_selector", "observation_key", "parse_liveliness_key", "stage_key",
+    "ACTION_KEY_TEMPLATE", "FUTURES_KEY_TEMPLATE", "KEY_PREFIX", "OBSERVATION_KEY_TEMPLATE", "OFF_ACTION_PATH",
+    "PIPELINE", "WORKER_STAGES", "Stage", "action_key", "futures_key", "liveliness_key", "liveliness_selector",
+    "observation_key", "parse_liveliness_key", "stage_key",
     # schemas
-    "ActionChunk", "ChunkInfo", "DecodeRequest", "DecodeResult", "EmbodimentInfo", "EncodeRequest",
+    "ActionChunk", "PredictedFrames", "ChunkInfo", "DecodeRequest", "DecodeResult", "EmbodimentInfo", "EncodeRequest",
     "EncodeResult", "GroundingRequest", "GroundingResult", "IdmRequest", "IdmResult", "Metadata", "Observation",
     "PlanRequest", "PlanResult", "StageRequest", "StageResult", "WireError", "WireModel", "error_packb",
     "is_error_reply", "raise_if_error",

@@ -40,9 +40,13 @@ WORKER_STAGES: Final[Mapping[str, tuple[Stage, ...]]] = MappingProxyType({
 # ENCODE are independent and may run concurrently; DECODE is off the action path and runs only
 # when a caller asks for predicted frames.
 PIPELINE: Final[tuple[Stage, ...]] = (Stage.GROUNDING, Stage.ENCODE, Stage.PLAN, Stage.IDM)
+OFF_ACTION_PATH: Final[tuple[Stage, ...]] = (Stage.DECODE,)  # stages no chunk waits for
 
 ACTION_KEY_TEMPLATE: Final[str] = KEY_PREFIX + "/robots/{robot_id}/actions"
 OBSERVATION_KEY_TEMPLATE: Final[str] = KEY_PREFIX + "/robots/{robot_id}/observations"
+# The decoded predicted frames of a chunk asked with return_future (PredictedFrames), published
+# after the chunk itself: the actions never wait for them.
+FUTURES_KEY_TEMPLATE: Final[str] = KEY_PREFIX + "/robots/{robot_id}/futures"
 
 # A robot id also names HTTP sessions and log lines, so it is held to a conservative alphabet.
 ROBOT_ID_RE: Final[re.Pattern[str]] = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -97,6 +101,10 @@ def parse_liveliness_key(key: str) -> tuple[Stage, str]:
 
 def action_key(robot_id: str) -> str:
     return ACTION_KEY_TEMPLATE.format(robot_id=check_robot_id(robot_id))
+
+
+def futures_key(robot_id: str) -> str:
+    return FUTURES_KEY_TEMPLATE.format(robot_id=check_robot_id(robot_id))
 
 
 def observation_key(robot_id: str) -> str:

@@ -141,14 +141,25 @@ class SimLoop:
         if self.video is not None or self.recorder is not None:
             images = self.env.render() if self.env.can_render else None  # once, for both
             if self.video is not None:
-                self.video.write(images, chunk.future_frames if chunk is not None else None, offset)
+                self.video.write(images, self._predicted(chunk), offset)
             if self.recorder is not None:
                 self.recorder.on_step(self.env.steps, images, self.env.state(), action)
         return self.hook(self.env, instruction) if self.hook else None
 
+    def _predicted(self, chunk: ActionChunk | None):
+        """The chunk's predicted frames: in the chunk (an in-process policy), or the remote
+        policy's fetch of them, which the video writer waits for without stalling this loop."""
+        if chunk is None:
+            return None
+        if chunk.future_frames is not None:
+            return chunk.future_frames
+        fetch = getattr(self.policy, "futures", None)
+        return fetch(chunk) if fetch is not None else None
+
     def _adopted(self, chunk: ActionChunk, step0: int, res: EpisodeResult) -> None:
         if self.recorder is not None:
-            self.recorder.on_chunk(step0, chunk, res.latencies_ms[-1] if res.latencies_ms else None)
+            self.recorder.on_chunk(step0, chunk, res.latencies_ms[-1] if res.latencies_ms else None,
+                                   frames=self._predicted(chunk))
 
     def _done(self, instruction: str) -> bool:
         return checks.success(self.resolve(instruction), self.env)
@@ -250,3 +261,5 @@ class SimLoop:
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
+        if hasattr(self.policy, "close"):
+            self.policy.close()

@@ -5,16 +5,21 @@ Both return a geact_proto ActionChunk, so the loop validates and executes them t
 
 from __future__ import annotations
 
+import logging
 import time
+from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Callable, Optional, Protocol
 
 import numpy as np
 
-from geact_proto import DENSE_ACTIONS, EXECUTE_N, SPARSE_ACTIONS, ActionChunk, Observation
+from geact_proto import DENSE_ACTIONS, EXECUTE_N, SPARSE_ACTIONS, ActionChunk, Observation, ProtocolError
 
 from robot_client.experts import make_expert
 from robot_client.sim.env import SimEnv
 from robot_client.tasks.base import Goal
+
+log = logging.getLogger("robot_client.policy")
 
 
 class PolicyGaveUp(RuntimeError):
@@ -75,13 +80,42 @@ class ScriptedPolicy:
 
 
 class RemotePolicy:
-    """A GE-Act server behind geact_proto's HttpPolicyClient."""
+    """A GE-Act server behind geact_proto's HttpPolicyClient.
+
+    With `return_future` the server returns each chunk without waiting for its predicted frames;
+    they are fetched here, in a thread of their own (GET /futures/{chunk_id}), so the control
+    loop never waits for them either. `futures(chunk)` hands the fetch to the video writer."""
 
     name = "remote"
     remote = True
+    KEEP = 4  # fetches kept per policy: the chunk being executed and the next ones
 
     def __init__(self, client, *, return_future: bool = False):
         self.client, self.return_future = client, return_future
+        self._fetcher = None
+        if return_future and hasattr(client, "futures"):
+            self._fetcher = ThreadPoolExecutor(1, thread_name_prefix="futures")
+        self._fetches: "OrderedDict[str, Future]" = OrderedDict()
 
     def act(self, obs: Observation) -> ActionChunk:
-        return self.client.act(obs, return_future=self.return_future)
+        chunk = self.client.act(obs, return_future=self.return_future)
+        if self._fetcher is not None:
+            self._fetches[chunk.chunk_id] = self._fetcher.submit(self._fetch, chunk.chunk_id)
+            while len(self._fetches) > self.KEEP:
+                self._fetches.popitem(last=False)
+        return chunk
+
+    def futures(self, chunk: ActionChunk) -> Optional[Future]:
+        """The fetch of this chunk's predicted frames ({view: [uint8 frames]} or None), if any."""
+        return self._fetches.get(chunk.chunk_id)
+
+    def _fetch(self, chunk_id: str) -> Optional[dict]:
+        try:
+            return self.client.futures(chunk_id).frames
+        except ProtocolError as e:  # frames are for a person to look at: never an episode's failure
+            log.warning("predicted frames of chunk %s: %s", chunk_id, e)
+            return None
+
+    def close(self) -> None:
+        if self._fetcher is not None:
+            self._fetcher.shutdown(wait=False)  # fetches already asked finish: the video waits on them

@@ -18,6 +18,7 @@ shows that episode alone; `run_step` counts steps across the whole run. Entity p
 
 from __future__ import annotations
 
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -28,6 +29,7 @@ from geact_proto import get_embodiment
 INSTALL_HINT = ("--rerun/--rerun-spawn need the Rerun SDK: pip install 'geact[rerun]' (or pip install rerun-sdk); "
                 "it changes nothing else this stack has installed")
 FUTURE_SLOTS = ("dense_13", "dense_26", "dense_39", "dense_52", "sparse_1", "sparse_2")  # eq. 6: 4 dense + 2 sparse
+FETCH_WAIT_S = 10.0  # at an episode's end, how long a chunk's frames fetch is waited for
 JPEG_QUALITY = 85  # raw 256x384 views would be ~0.9 MB a step; JPEG is ~30x smaller
 
 
@@ -68,6 +70,7 @@ class RerunRecorder:
         self.timeline = "episode"
         self.run_step = 0
         self.chunks = 0
+        self._pending: list[tuple[int, int, Future]] = []  # (chunk step, run step, frames fetch)
         for entity in ("actions/executed", "state/joints"):
             self.rec.log(entity, rr.SeriesLines(names=list(self.joints)), static=True)
 
@@ -85,8 +88,10 @@ class RerunRecorder:
         self.rec.log("episode/instruction", self.rr.TextDocument(f"{task} (seed {seed}): {instruction}"))
         self.rec.log("episode/events", self.rr.TextLog(f"episode {task} seed {seed} starts: {instruction!r}"))
 
-    def on_chunk(self, step: int, chunk: Any, latency_ms: Optional[float]) -> None:
-        """A chunk the loop adopted at env step `step` (its row 0 is due then)."""
+    def on_chunk(self, step: int, chunk: Any, latency_ms: Optional[float], frames: Any = None) -> None:
+        """A chunk the loop adopted at env step `step` (its row 0 is due then). `frames`: its
+        predicted frames, or the fetch of them still running (a served chunk comes before its
+        frames): logged at this chunk's step once the fetch is done, never waited for here."""
         rr, rec = self.rr, self.rec
         self._at(step)
         name = f"actions/planned/chunk_{self.chunks:03d}"
@@ -102,19 +107,48 @@ class RerunRecorder:
             rec.log(f"timing/{key.replace('.', '_')}", rr.Scalars(float(ms)))
         if latency_ms is not None:
             rec.log("timing/client_round_trip", rr.Scalars(float(latency_ms)))
-        frames = chunk.future_frames or {}
-        for view, fs in frames.items():
-            for slot, f in zip(FUTURE_SLOTS, fs):
-                if isinstance(f, np.ndarray):
-                    rec.log(f"future/{view}/{slot}", rr.Image(f).compress(jpeg_quality=JPEG_QUALITY))
+        frames = chunk.future_frames if chunk.future_frames is not None else frames
+        if isinstance(frames, Future):
+            self._pending.append((step, self.run_step, frames))
+        else:
+            self._log_frames(frames or {})
         rec.log("episode/events", rr.TextLog(
             f"chunk {self.chunks - 1} at step {step}: {actions.shape[0]} actions, executes {chunk.execute_n}"
             + (f", {latency_ms:.0f} ms round trip" if latency_ms is not None else "")
             + (", with imagined frames" if frames else "")))
 
+    def _log_frames(self, frames: dict) -> None:
+        for view, fs in frames.items():
+            for slot, f in zip(FUTURE_SLOTS, fs):
+                if isinstance(f, np.ndarray):
+                    self.rec.log(f"future/{view}/{slot}", self.rr.Image(f).compress(jpeg_quality=JPEG_QUALITY))
+
+    def _log_fetched(self, wait: bool) -> None:
+        """Log the fetched frames of earlier chunks at their own step (`wait`: at the episode's end)."""
+        still = []
+        for step, run_step, fut in self._pending:
+            if wait and not fut.done():
+                try:
+                    fut.result(timeout=FETCH_WAIT_S)
+                except Exception:
+                    pass
+            if not fut.done():
+                still.append((step, run_step, fut))
+                continue
+            frames = None if fut.cancelled() or fut.exception() is not None else fut.result()
+            if frames:
+                now = self.run_step
+                self.run_step = run_step
+                self._at(step)
+                self._log_frames(frames)
+                self.run_step = now
+        self._pending = still
+
     def on_step(self, step: int, images: Optional[dict], state: np.ndarray, action: np.ndarray) -> None:
         """After env step `step` (1-based: the step that just ran); `action` is what was sent."""
         rr, rec = self.rr, self.rec
+        if self._pending:
+            self._log_fetched(wait=False)
         self.run_step += 1
         self._at(step)
         for view, img in (images or {}).items():
@@ -128,6 +162,7 @@ class RerunRecorder:
 
     def end_episode(self, result: Any) -> None:
         rr = self.rr
+        self._log_fetched(wait=True)
         self._at(result.steps)
         outcome = "success" if result.success else ("error" if result.error else "failure")
         self.rec.log("episode/outcome", rr.AnyValues(

@@ -28,11 +28,13 @@ from geact_proto import (
     MAX_ACTION_DIM,
     MAX_INSTRUCTION_CHARS,
     OBSERVATION_KEY_TEMPLATE,
+    ActionChunk,
     ErrorCode,
     Metadata,
     MethodNotAllowed,
     NotFound,
     PayloadTooLarge,
+    PredictedFrames,
     ProtocolError,
     RequestTimeout,
     StageUnavailable,
@@ -40,12 +42,14 @@ from geact_proto import (
     ValidationFailure,
     WireError,
     action_key,
+    futures_key,
 )
 from geact_proto.schemas._arrays import describe
 
 from services.gateway.admission import Admission
 from services.gateway.console import ConsoleStore, add_console_routes
 from services.gateway.errors import error_body, status_of
+from services.gateway.futures import FutureStore
 from services.gateway.images import encode_png, png_base64
 from services.gateway.metrics import Metrics
 from services.gateway.observations import ObservationServer
@@ -114,6 +118,7 @@ class Gateway:
         self.console = (ConsoleStore(settings.console_robots, settings.console_window_s)
                         if settings.console_robots > 0 else None)
         self.console_pool = ThreadPoolExecutor(1, thread_name_prefix="console")
+        self.futures = FutureStore(settings.futures_kept)  # predicted frames by chunk_id (GET /futures)
 
     def close(self) -> None:
         if self.observations is not None:
@@ -136,15 +141,18 @@ class Gateway:
             self.orchestrator.model = await asyncio.get_running_loop().run_in_executor(self.executor, ask)
         return self.orchestrator.model or self.settings.model_name or "unknown"
 
-    async def act(self, req: ActRequest, *, publish: bool, parse_ms: Optional[float] = None):
-        """`parse_ms`: what decoding the body cost the caller (HTTP, openpi), for the console."""
+    async def act(self, req: ActRequest, *, publish: bool, parse_ms: Optional[float] = None) -> ActionChunk:
+        """`parse_ms`: what decoding the body cost the caller (HTTP, openpi), for the console.
+        With return_future the chunk comes back at once and its predicted frames follow
+        (`_follow`: GET /futures/{chunk_id} and the robot's futures key)."""
         t0 = time.perf_counter()
         with self.admission.admit():  # 503 at once while the gateway shuts down
             await self.model_name()
-            chunk, frames = await self.admission.guard(self.orchestrator.act(req.observation, req.return_future))
+            chunk, decode = await self.admission.guard(self.orchestrator.act(req.observation, req.return_future))
+        if decode is not None:
+            self._follow(chunk, decode, t0)
         if publish and self.settings.publish_actions:
-            # The topic carries the chunk without predicted frames: robots never need them and
-            # they are ~100x the chunk's size.
+            # The topic carries the chunk only: predicted frames have their own key (~100x its size).
             self.session.put(action_key(req.observation.robot_id), chunk.packb())
         elapsed = time.perf_counter() - t0
         self.metrics.request_seconds.labels("act").observe(elapsed)
@@ -153,10 +161,43 @@ class Gateway:
             if parse_ms is not None:
                 timing["parse"] = parse_ms
             try:
-                self.console.record(req.observation, chunk, frames, timing)  # references only: O(1)
+                self.console.record(req.observation, chunk, None, timing)  # references only: O(1)
             except Exception:  # the console must never fail a request
                 log.exception("console: could not record the request")
-        return chunk, frames
+        return chunk
+
+    def _follow(self, chunk: ActionChunk, decode: "asyncio.Future", t0: float) -> None:
+        """When the decode started beside the IDM finishes: keep its frames for GET /futures, show
+        them in the console, publish them on the robot's futures key. Runs on the event loop."""
+        chunk_id, robot_id = chunk.chunk_id, chunk.robot_id
+        self.futures.expect(chunk_id, robot_id)
+
+        def done(task: "asyncio.Future") -> None:
+            if task.cancelled():
+                return
+            err = task.exception()
+            if err is not None:
+                self.futures.fail(chunk_id, err)
+                return
+            frames, hop = task.result()
+            result = PredictedFrames(chunk_id=chunk_id, frames=frames, robot_id=robot_id,
+                                     timing_ms={"decode": hop.get("decode", 0.0),
+                                                "total": (time.perf_counter() - t0) * 1e3})
+            self.futures.resolve(chunk_id, result)
+            self.metrics.request_seconds.labels("futures").observe(result.timing_ms["total"] / 1e3)
+            if self.console is not None:
+                self.console.attach_future(robot_id or "default", chunk_id, frames)
+            if self.settings.publish_actions and robot_id is not None:
+                # ~5 MB of raw frames: packed off the event loop
+                self.executor.submit(self._publish_futures, robot_id, result)
+
+        decode.add_done_callback(done)
+
+    def _publish_futures(self, robot_id: str, frames: PredictedFrames) -> None:
+        try:
+            self.session.put(futures_key(robot_id), frames.packb())
+        except Exception:  # a closing session, an oversized payload: the HTTP path still has them
+            log.warning("could not publish the predicted frames of %s", frames.chunk_id, exc_info=True)
 
 
 def serve_http(app: FastAPI, drain_s: float = 2.0, **uvicorn_kwargs: Any) -> None:
@@ -218,7 +259,7 @@ def create_app(settings: GatewaySettings, openpi: Optional["OpenpiSettings"] = N
             gw = Gateway(settings, session, metrics)
             if settings.serve_observations:
                 async def handle(req: ActRequest) -> bytes:
-                    chunk, _ = await gw.act(req, publish=False)
+                    chunk = await gw.act(req, publish=False)
                     metrics.requests.labels("zenoh_observation", "ok").inc()
                     return chunk.packb()
 
@@ -355,20 +396,33 @@ def create_app(settings: GatewaySettings, openpi: Optional["OpenpiSettings"] = N
         req = await loop.run_in_executor(gw.executor, lambda: parse_body(
             body, request.headers.get("content-type"), max_bytes=settings.max_body_bytes))
         parse_ms = (time.perf_counter() - t0) * 1e3
-        chunk, frames = await gw.act(req, publish=True, parse_ms=parse_ms)
+        chunk = await gw.act(req, publish=True, parse_ms=parse_ms)
         timing = dict(chunk.timing_ms, parse=parse_ms, total=(time.perf_counter() - t0) * 1e3)
-        msgpack_out = wants_msgpack(request.headers.get("accept"))
-        if frames is not None:
-            enc = encode_png if msgpack_out else png_base64
-            frames = await loop.run_in_executor(
-                gw.executor, lambda: {v: [enc(f) for f in fs] for v, fs in frames.items()})
-            timing["total"] = (time.perf_counter() - t0) * 1e3
-        # Frames: PNG bytes in msgpack, base64 PNG strings in JSON (ActionChunk.future_frames).
-        chunk = chunk.model_copy(update={"timing_ms": timing, "future_frames": frames})
+        chunk = chunk.model_copy(update={"timing_ms": timing})
         metrics.requests.labels("/act", "200").inc()
-        if msgpack_out:
+        if wants_msgpack(request.headers.get("accept")):
             return Response(chunk.packb(), media_type=MSGPACK)
         return JSONResponse(chunk.to_json_dict())
+
+    @app.get("/futures/{chunk_id}", dependencies=[Depends(authorized)],
+             summary="The predicted frames of a chunk asked with return_future (geact_proto.PredictedFrames)",
+             responses={404: {"description": "not a chunk of the last ones asked with return_future"},
+                        503: {"description": "the decode failed, or is still running after wait_s "
+                                             "(the envelope names stage 'decode')"}})
+    async def futures(request: Request, chunk_id: str, wait_s: float = 5.0) -> Response:
+        gw = gateway(request)
+        if not 0 <= wait_s <= 30:
+            raise ValidationFailure("wait_s", "seconds in [0, 30]", describe(wait_s))
+        result = await gw.futures.get(chunk_id, wait_s)
+        msgpack_out = wants_msgpack(request.headers.get("accept"))
+        enc = encode_png if msgpack_out else png_base64  # PNG bytes in msgpack, base64 PNG in JSON
+        frames = await asyncio.get_running_loop().run_in_executor(
+            gw.executor, lambda: {v: [enc(f) for f in fs] for v, fs in result.frames.items()})
+        out = result.model_copy(update={"frames": frames})
+        metrics.requests.labels("/futures/{chunk_id}", "200").inc()
+        if msgpack_out:
+            return Response(out.packb(), media_type=MSGPACK)
+        return JSONResponse(out.to_json_dict())
 
     @app.get("/healthz", summary="The gateway process is up (no dependency checks)")
     async def healthz() -> dict:

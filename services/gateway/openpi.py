@@ -178,7 +178,7 @@ class OpenpiServer:
             req = await loop.run_in_executor(gw.executor, parse)
             embodiment = req.observation.embodiment
             parse_ms = (time.perf_counter() - t0) * 1e3
-            chunk, _ = await gw.act(req, publish=True, parse_ms=parse_ms)
+            chunk = await gw.act(req, publish=True, parse_ms=parse_ms)
         except ProtocolError as e:
             e = openpi_obs.openpi_field(e, embodiment)
             if e.envelope.stage is None:  # stage errors were counted where the hop failed

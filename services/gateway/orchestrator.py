@@ -1,6 +1,6 @@
 """One /act request over the workers: grounding || encode, then plan, then idm (|| decode when
-predicted frames are asked for). The order comes from geact_proto.PIPELINE; only the
-parallelism is decided here.
+predicted frames are asked for: started beside the IDM, but the chunk never waits for it). The
+order comes from geact_proto.PIPELINE; only the parallelism is decided here.
 
 Each hop has a deadline (its stage timeout). Inside it the call goes to one live replica and,
 if that replica is gone (zero replies), answers UNAVAILABLE/INTERNAL or times out, to the next
@@ -105,9 +105,10 @@ class Orchestrator:
                 self.metrics.batch_size.labels(stage.value).observe(float(reply.meta["batch"]))
             return result
 
-    async def act(self, obs: Observation, return_future: bool = False,
-                  frame_encoder=None) -> tuple[ActionChunk, Optional[dict[str, list[np.ndarray]]]]:
-        """-> (chunk without frames, predicted frames per view as uint8 arrays or None)."""
+    async def act(self, obs: Observation, return_future: bool = False
+                  ) -> tuple[ActionChunk, Optional["asyncio.Future"]]:
+        """-> (the chunk, as soon as the IDM answers; the decode of its predicted frames still
+        running, as a task giving (uint8 arrays per view, decode timings), or None when not asked)."""
         t0 = time.perf_counter()
         timing: dict[str, float] = {}
         head = obs.images[obs.head_view]
@@ -119,19 +120,27 @@ class Orchestrator:
                                                        mask=grounding.mask), PlanResult, timing)
         idm_call = self.call(Stage.IDM, IdmRequest(embodiment=obs.embodiment, latents=encoded.latents,
                                                    future=plan.future, state=obs.state), IdmResult, timing)
-        frames = None
+        decode = None
         if return_future:
-            # Decoding is off the action path, so it overlaps the IDM instead of following it.
-            dec_call = self.call(Stage.DECODE, DecodeRequest(latents=plan.future), DecodeResult, timing)
-            actions, decoded = await _gather_in_order(idm_call, dec_call)
-            frames = {v: list(decoded.frames[i]) for i, v in enumerate(obs.spec.views)}
-        else:
+            # Started now, beside the IDM; the chunk does not wait for it (the frames follow by chunk_id).
+            decode = asyncio.ensure_future(self._decode(plan.future, obs.spec.views))
+        try:
             actions = await idm_call
+        except BaseException:
+            if decode is not None:
+                decode.cancel()  # no chunk, so nobody can ask for its frames
+            raise
         timing["total"] = (time.perf_counter() - t0) * 1e3
         chunk = ActionChunk(actions=actions.actions, sparse_actions=actions.sparse_actions,
                             chunk_id=uuid.uuid4().hex, timing_ms=timing, model=self.model or "geact",
                             robot_id=obs.robot_id)
-        return chunk, frames
+        return chunk, decode
+
+    async def _decode(self, future: np.ndarray, views: tuple[str, ...]) -> tuple[dict[str, list[np.ndarray]], dict]:
+        """-> (uint8 frames per view, the decode hop's timings)."""
+        timing: dict[str, float] = {}
+        decoded = await self.call(Stage.DECODE, DecodeRequest(latents=future), DecodeResult, timing)
+        return {v: list(decoded.frames[i]) for i, v in enumerate(views)}, timing
 
 
 async def _gather_in_order(*aws):

@@ -55,6 +55,7 @@ class GatewaySettings:
     zenoh_threads: int = 64  # blocking gets run here: 8 robots x 2 parallel hops, with headroom
     console_robots: int = 8  # GET /console keeps the latest request of this many robots; 0 = off
     console_window_s: float = 60.0  # ... and their stage timings over this window (p50/p90)
+    futures_kept: int = 32  # predicted frames of this many recent chunks stay fetchable (~5 MB each)
 
     def __post_init__(self) -> None:
         if self.max_body_bytes < 1024:
@@ -65,6 +66,8 @@ class GatewaySettings:
         if self.console_robots < 0 or self.console_window_s <= 0:
             raise ValueError(f"GatewaySettings.console_robots/console_window_s: expected >= 0 / > 0, got "
                              f"{self.console_robots}/{self.console_window_s}")
+        if self.futures_kept < 1:
+            raise ValueError(f"GatewaySettings.futures_kept: expected >= 1, got {self.futures_kept}")
         if self.api_token is not None and not self.api_token.strip():
             raise ValueError("GatewaySettings.api_token: expected a non-empty token or None")
 

@@ -26,6 +26,7 @@ from geact_proto import (
     Observation,
     PlanRequest,
     PlanResult,
+    PredictedFrames,
     ValidationFailure,
     WireModel,
     get_embodiment,
@@ -72,6 +73,8 @@ def messages(embodiment: str) -> list[WireModel]:
                     timing_ms={"total": 40.0, "plan": 20.0}, model="debug", robot_id="r-1",
                     future_frames={emb.views[0]: [image(1), image(2)]}),
         Metadata.default(model="debug"),
+        PredictedFrames(chunk_id="c-1", robot_id="r-1", timing_ms={"decode": 9.0, "total": 50.0},
+                        frames={v: [image(1), image(2)] for v in emb.views}),
     ]
 
 

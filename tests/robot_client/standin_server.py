@@ -21,7 +21,16 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 
-from geact_proto import ActionChunk, Metadata, StageUnavailable, ValidationFailure, WireError, packb, unpackb
+from geact_proto import (
+    ActionChunk,
+    Metadata,
+    PredictedFrames,
+    StageUnavailable,
+    ValidationFailure,
+    WireError,
+    packb,
+    unpackb,
+)
 
 MSGPACK = "application/msgpack"
 
@@ -52,6 +61,12 @@ def make_handler(mode: str, delay: float):
                 self._send(200, b'{"status": "ok"}', "application/json")
             elif self.path == "/metadata":
                 self._send(200, packb(Metadata.default(model="standin").to_wire()))
+            elif self.path.startswith("/futures/"):
+                # Like the gateway: a chunk's predicted frames by its id, PNG bytes in msgpack.
+                chunk_id = self.path.split("/")[2].split("?")[0]
+                frame = _png(np.full((256, 384, 3), 7, np.uint8))
+                frames = {v: [frame] * 6 for v in ("top", "left_wrist", "right_wrist")}
+                self._send(200, PredictedFrames(chunk_id=chunk_id, frames=frames, timing_ms={"total": 1.0}).packb())
             else:
                 self._send(404, WireError.from_exception(ValidationFailure("path", "/act", self.path)).packb())
 
@@ -78,11 +93,7 @@ def make_handler(mode: str, delay: float):
                 state = np.zeros(16, np.float32)
             chunk = ActionChunk(actions=np.tile(state, (52, 1)), sparse_actions=np.tile(state, (2, 1)),
                                 timing_ms={"total": 1.0}, model="standin", robot_id=doc.get("robot_id"))
-            wire = chunk.to_wire()
-            if doc.get("return_future"):
-                # Like the gateway: predicted frames as PNG bytes in msgpack (here: the views upside down).
-                wire["future_frames"] = {v: [_png(np.asarray(img)[::-1])] * 6 for v, img in doc["images"].items()}
-            self._send(200, packb(wire))
+            self._send(200, packb(chunk.to_wire()))
 
     return Handler
 

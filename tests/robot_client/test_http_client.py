@@ -27,8 +27,10 @@ def test_act_metadata_health(standin):
         assert isinstance(chunk, ActionChunk)
         chunk.validate_for("aloha")
         np.testing.assert_allclose(chunk.actions[0], np.arange(14) / 14, rtol=1e-6)
-        frames = c.act(_obs(), return_future=True).future_frames  # PNG bytes decoded to arrays
-        assert frames["top"][0].shape == (256, 384, 3)
+        chunk = c.act(_obs(), return_future=True)
+        assert chunk.future_frames is None  # the frames follow the chunk, by its id
+        got = c.futures(chunk.chunk_id)  # PNG bytes decoded to arrays
+        assert got.chunk_id == chunk.chunk_id and got.frames["top"][0].shape == (256, 384, 3)
 
 
 def test_error_envelope_raises_typed_errors(standin):

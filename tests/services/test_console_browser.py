@@ -178,7 +178,7 @@ def test_console_follows_a_running_simulation(stack, browser):
         first = _robot(browser)
         assert first["view_width"] == [384, 384, 384]
         assert "the first 30 are executed" in first["exec_n"]
-        assert first["timing"] == ["parse", "grounding", "encode", "plan", "idm", "decode", "total"]
+        assert first["timing"] == ["parse", "grounding", "encode", "plan", "idm", "total"]  # decode follows the chunk
         assert float(first["total_ms"]) > 0
         assert js(browser, "return document.getElementById('empty').hidden") is True
 

@@ -12,7 +12,17 @@ import pytest
 import zenoh
 from fastapi.testclient import TestClient
 
-from geact_proto import ActionChunk, Observation, WireError, action_key, observation_key, packb, unpackb
+from geact_proto import (
+    ActionChunk,
+    Observation,
+    PredictedFrames,
+    WireError,
+    action_key,
+    futures_key,
+    observation_key,
+    packb,
+    unpackb,
+)
 
 from services.batching import BatchSettings
 from services.gateway import GatewaySettings, StageTimeouts, create_app
@@ -80,17 +90,51 @@ def test_act_json_and_msgpack(stack):
     assert ActionChunk.unpackb(r.content).validate_for("aloha").actions.dtype == np.float32
 
 
-def test_return_future_frames(stack):
-    r = stack.client.post("/act", json=json_body(return_future=True))
-    assert r.status_code == 200
-    frames = r.json()["future_frames"]
-    assert set(frames) == {"top", "left_wrist", "right_wrist"} and all(len(v) == 6 for v in frames.values())
-    from services.gateway.images import decode_image
-    assert decode_image(frames["top"][0], "f").shape == (256, 384, 3)
-    r = stack.client.post("/act", content=packb(msgpack_doc(return_future=True)),
-                          headers={"content-type": "application/msgpack", "accept": "application/msgpack"})
-    chunk = ActionChunk.unpackb(r.content)
-    assert chunk.future_frames["top"][5][:8] == b"\x89PNG\r\n\x1a\n"
+def test_return_future_frames_follow_the_chunk(stack):
+    """The chunk comes back without its frames (they never delay the actions); GET
+    /futures/{chunk_id} and the robot's futures key carry them; every wrong fetch is named."""
+    c = stack.client
+    with open_session(ZenohSettings(connect=(stack.ep,))) as robot:
+        sub = robot.declare_subscriber(futures_key("fr1"), zenoh.handlers.FifoChannel(4))
+        time.sleep(0.3)
+        r = c.post("/act", json=json_body(robot_id="fr1", return_future=True))
+        assert r.status_code == 200 and "future_frames" not in r.json()
+        chunk_id = r.json()["chunk_id"]
+        assert "decode" not in r.json()["timing_ms"]  # the chunk did not wait for the decode
+        got = c.get(f"/futures/{chunk_id}")
+        assert got.status_code == 200, got.text
+        doc = got.json()
+        assert doc["chunk_id"] == chunk_id and doc["robot_id"] == "fr1" and doc["timing_ms"]["decode"] > 0
+        frames = doc["frames"]
+        assert set(frames) == {"top", "left_wrist", "right_wrist"} and all(len(v) == 6 for v in frames.values())
+        from services.gateway.images import decode_image
+        assert decode_image(frames["top"][0], "f").shape == (256, 384, 3)
+        published = PredictedFrames.unpackb(sub.handler.recv().payload.to_bytes())  # raw uint8, not PNG
+        assert published.chunk_id == chunk_id and published.frames["top"][5].shape == (256, 384, 3)
+    mp = c.get(f"/futures/{chunk_id}", headers={"accept": "application/msgpack"})
+    assert PredictedFrames.unpackb(mp.content).frames["top"][5][:8] == b"\x89PNG\r\n\x1a\n"
+    missing = c.get("/futures/no-such-chunk")
+    assert missing.status_code == 404 and missing.json()["error"]["field"] == "chunk_id"
+    bad = c.get(f"/futures/{chunk_id}?wait_s=99")
+    assert bad.status_code == 422 and bad.json()["error"]["field"] == "wait_s"
+    plain = c.post("/act", json=json_body()).json()["chunk_id"]  # not asked: nothing kept
+    assert c.get(f"/futures/{plain}").status_code == 404
+
+
+def test_http_client_fetches_the_frames(stack):
+    from geact_proto.client import HttpPolicyClient
+
+    base = str(stack.client.base_url)
+    obs = Observation(embodiment="aloha", instruction="pick the cube",
+                      images={v: frame(i) for i, v in enumerate(("top", "left_wrist", "right_wrist"))},
+                      state=np.zeros(14, np.float32))
+    client = HttpPolicyClient(base)
+    client._client.close()
+    client._client = stack.client  # TestClient speaks httpx's API: the same client code, in process
+    chunk = client.act(obs, return_future=True)
+    frames = client.futures(chunk.chunk_id).frames
+    assert chunk.future_frames is None and frames["left_wrist"][0].shape == (256, 384, 3)
+    assert frames["left_wrist"][0].dtype == np.uint8
 
 
 def test_worker_side_validation_reaches_client(stack):
@@ -224,6 +268,7 @@ def test_console_sees_each_transport(stack):
     c = stack.client
     r = c.post("/act", json=json_body(robot_id="con-http", return_future=True))
     assert r.status_code == 200
+    assert c.get(f"/futures/{r.json()['chunk_id']}").status_code == 200  # decoded: the console has them too
     with open_session(ZenohSettings(connect=(stack.ep,))) as robot:
         sub = robot.declare_subscriber(action_key("con-zenoh"), zenoh.handlers.FifoChannel(4))
         time.sleep(0.3)

@@ -16,6 +16,7 @@ stale observation and keep the robot blind for (retries + 1) x timeout (41 s wit
 
 from __future__ import annotations
 
+import base64
 import io
 from typing import Any, Optional
 
@@ -23,7 +24,7 @@ import numpy as np
 
 from geact_proto.codec import packb, unpackb
 from geact_proto.errors import ErrorCode, ProtocolError, StageUnavailable, ValidationFailure
-from geact_proto.schemas import ActionChunk, Metadata, Observation
+from geact_proto.schemas import ActionChunk, Metadata, Observation, PredictedFrames
 from geact_proto.schemas._base import is_error_reply, raise_if_error
 
 MSGPACK = "application/msgpack"
@@ -76,16 +77,30 @@ class HttpPolicyClient:
 
     # ------------------------------------------------------------------ API
     def act(self, observation: Observation, *, return_future: bool = False) -> ActionChunk:
-        """One re-plan: observation -> the chunk to execute. Raises, never returns a bad chunk."""
+        """One re-plan: observation -> the chunk to execute. Raises, never returns a bad chunk.
+        `return_future`: the gateway also decodes the predicted frames, without delaying the chunk;
+        fetch them with `futures(chunk.chunk_id)`."""
         body = observation.to_wire()
         if self.robot_id is not None:
             body["robot_id"] = self.robot_id
         body["return_future"] = bool(return_future)
         reply = self._request("POST", "/act", content=packb(body), headers={"Content-Type": MSGPACK})
+        return ActionChunk.from_wire(self._decode(reply))
+
+    def futures(self, chunk_id: str, wait_s: float = 5.0) -> PredictedFrames:
+        """GET /futures/{chunk_id}: the predicted frames of a chunk asked with return_future, as
+        uint8 arrays (needs Pillow), waiting up to `wait_s` on the gateway for a decode still running.
+        Raises NotFound (an id the gateway does not keep) or the decode's 503."""
+        reply = self._request("GET", f"/futures/{chunk_id}", params={"wait_s": wait_s},
+                              timeout=self.timeout + wait_s)  # the gateway may hold the reply wait_s
         doc = self._decode(reply)
-        if isinstance(doc, dict) and doc.get("future_frames") is not None:
-            doc = dict(doc, future_frames=_decode_frames(doc["future_frames"]))
-        return ActionChunk.from_wire(doc)
+        if isinstance(doc, dict) and isinstance(doc.get("frames"), dict):
+            frames = _decode_frames(doc["frames"])
+            if frames is None:
+                raise ValidationFailure("frames", "PNG frames this client can decode (pip install pillow)",
+                                        "frames it could not decode")
+            doc = dict(doc, frames=frames)
+        return PredictedFrames.from_wire(doc)
 
     def metadata(self) -> Metadata:
         return Metadata.from_wire(self._decode(self._request("GET", "/metadata")))
@@ -159,6 +174,8 @@ def _decode_frames(frames: Any) -> Any:
     out: dict[str, list] = {}
     try:
         for view, fs in frames.items():
+            # PNG bytes (msgpack) or base64 PNG (a JSON reply)
+            fs = [base64.b64decode(f) if isinstance(f, str) else f for f in fs]
             out[view] = [np.asarray(Image.open(io.BytesIO(f)).convert("RGB")) if isinstance(f, (bytes, bytearray))
                          else f for f in fs]
     except Exception:

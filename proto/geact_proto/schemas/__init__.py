@@ -2,6 +2,7 @@
 
 from geact_proto.schemas._base import WireModel, WirePart, is_error_reply, new_request_id, raise_if_error
 from geact_proto.schemas.action import ActionChunk
+from geact_proto.schemas.futures import PredictedFrames
 from geact_proto.schemas.metadata import ChunkInfo, EmbodimentInfo, Metadata
 from geact_proto.schemas.observation import Observation
 from geact_proto.schemas.stages import (
@@ -23,6 +24,7 @@ from geact_proto.schemas.wire_error import WireError, error_packb
 __all__ = [
     "ActionChunk", "ChunkInfo", "DecodeRequest", "DecodeResult", "EmbodimentInfo", "EncodeRequest",
     "EncodeResult", "GroundingRequest", "GroundingResult", "IdmRequest", "IdmResult", "Metadata",
-    "Observation", "PlanRequest", "PlanResult", "StageRequest", "StageResult", "WireError", "WireModel", "WirePart",
+    "Observation", "PlanRequest", "PlanResult", "PredictedFrames", "StageRequest", "StageResult", "WireError",
+    "WireModel", "WirePart",
     "error_packb", "is_error_reply", "new_request_id", "raise_if_error",
 ]

@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Mapping, Union
 
 import numpy as np
 
 from geact_proto.constants import MAX_ACTION_DIM, MAX_INSTRUCTION_CHARS
 from geact_proto.embodiments import Embodiment
 from geact_proto.errors import ValidationFailure
-from geact_proto.schemas._arrays import describe, float32_array, require_finite, require_positive_finite
+from geact_proto.schemas._arrays import (
+    describe,
+    float32_array,
+    require_array,
+    require_finite,
+    require_positive_finite,
+)
 
 INSTRUCTION_EXPECTED = f"a non-empty instruction of at most {MAX_INSTRUCTION_CHARS} characters"
 SEED_MAX = 2**64 - 1  # torch.Generator.manual_seed accepts [0, 2**64)
@@ -68,3 +74,16 @@ def coerce_actions(v: Any, field: str, *, rows: int | None) -> np.ndarray:
     if arr.ndim != 2 or (rows is not None and arr.shape[0] != rows) or not 1 <= arr.shape[1] <= MAX_ACTION_DIM:
         raise ValidationFailure(field, expected, describe(v))
     return require_finite(arr, field)
+
+
+Frame = Union[np.ndarray, str, bytes]  # uint8 [H, W, 3], or an encoded image (base64 PNG in JSON, PNG bytes in msgpack)
+
+
+def check_frames(v: Any, field: str) -> dict[str, list[Frame]]:
+    """view name -> list of frames (uint8 [H, W, 3] arrays, or encoded images as str/bytes)."""
+    if not isinstance(v, dict) or not all(isinstance(k, str) and isinstance(x, (list, tuple)) for k, x in v.items()):
+        raise ValidationFailure(field, "a map of view name to a list of frames", describe(v))
+    return {view: [f if isinstance(f, (str, bytes)) else
+                   require_array(f, f"{field}.{view}[{i}]", kind="uint8", pattern=("H", "W", 3))
+                   for i, f in enumerate(frames)]
+            for view, frames in v.items()}

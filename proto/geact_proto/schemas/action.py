@@ -6,7 +6,7 @@ must never apply a chunk shaped for another embodiment, hence `validate_for` on 
 
 from __future__ import annotations
 
-from typing import Any, Optional, Union
+from typing import Any, Optional
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
@@ -15,11 +15,9 @@ from geact_proto.constants import DENSE_ACTIONS, DT, EXECUTE_N, PROTOCOL_VERSION
 from geact_proto.embodiments import get_embodiment
 from geact_proto.errors import ErrorCode, ValidationFailure
 from geact_proto.keys import check_robot_id
-from geact_proto.schemas._arrays import describe, require_array, require_positive_finite
+from geact_proto.schemas._arrays import describe, require_positive_finite
 from geact_proto.schemas._base import WireModel, new_request_id, raise_if_error
-from geact_proto.schemas._fields import check_timings, coerce_actions
-
-Frame = Union[np.ndarray, str, bytes]  # uint8 [H, W, 3], or an encoded image (base64 PNG in JSON, PNG bytes in msgpack)
+from geact_proto.schemas._fields import Frame, check_frames, check_timings, coerce_actions
 
 
 class ActionChunk(WireModel):
@@ -76,15 +74,7 @@ class ActionChunk(WireModel):
     @field_validator("future_frames", mode="before")
     @classmethod
     def _frames(cls, v: Any) -> Optional[dict[str, list[Frame]]]:
-        if v is None:
-            return None
-        if not isinstance(v, dict) or not all(isinstance(k, str) and isinstance(x, (list, tuple))
-                                              for k, x in v.items()):
-            raise ValidationFailure("future_frames", "a map of view name to a list of frames", describe(v))
-        return {view: [f if isinstance(f, (str, bytes)) else
-                       require_array(f, f"future_frames.{view}[{i}]", kind="uint8", pattern=("H", "W", 3))
-                       for i, f in enumerate(frames)]
-                for view, frames in v.items()}
+        return None if v is None else check_frames(v, "future_frames")
 
     @model_validator(mode="after")
     def _consistent(self) -> "ActionChunk":

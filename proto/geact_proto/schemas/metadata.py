@@ -11,7 +11,7 @@ from pydantic import field_validator
 from geact_proto.constants import DENSE_ACTIONS, DT, EXECUTE_N, IMAGE_SIZE, PROTOCOL_VERSION, SPARSE_ACTIONS
 from geact_proto.embodiments import EMBODIMENT_REGISTRY
 from geact_proto.errors import ErrorCode, ValidationFailure
-from geact_proto.keys import ACTION_KEY_TEMPLATE, OBSERVATION_KEY_TEMPLATE
+from geact_proto.keys import ACTION_KEY_TEMPLATE, FUTURES_KEY_TEMPLATE, OBSERVATION_KEY_TEMPLATE
 from geact_proto.schemas._arrays import describe
 from geact_proto.schemas._base import WireModel, WirePart
 
@@ -38,6 +38,7 @@ class Metadata(WireModel):
     action_key: str  # template with a literal {robot_id}
     observation_key: str
     model: str
+    futures_key: str = FUTURES_KEY_TEMPLATE  # predicted frames of chunks asked with return_future
 
     @field_validator("protocol", mode="before")
     @classmethod
@@ -56,4 +57,4 @@ class Metadata(WireModel):
             embodiments={name: EmbodimentInfo(dof=e.dof, views=e.views) for name, e in EMBODIMENT_REGISTRY.items()},
             image_size=IMAGE_SIZE,
             chunk=ChunkInfo(dense=DENSE_ACTIONS, sparse=SPARSE_ACTIONS, execute_n=EXECUTE_N, dt=DT),
-            action_key=action_key, observation_key=observation_key, model=model)
+            action_key=action_key, observation_key=observation_key, model=model, futures_key=FUTURES_KEY_TEMPLATE)

@@ -31,8 +31,10 @@ const svg = (tag, attrs = {}) => {
   for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
   return e;
 };
+// Imagined frames can change under one seq (they follow their chunk): their URL names the chunk too.
 const frameUrl = (r, kind, view, i) =>
-  `/console/frames/${encodeURIComponent(r.robot_id)}/${r.seq}/${kind}/${encodeURIComponent(view)}/${i}.jpg`;
+  `/console/frames/${encodeURIComponent(r.robot_id)}/${r.seq}/${kind}/${encodeURIComponent(view)}/${i}.jpg` +
+  (kind === "future" && r.future_chunk ? `?chunk=${encodeURIComponent(r.future_chunk)}` : "");
 
 function setStatus(state, text) {
   body.dataset.state = state;
@@ -67,7 +69,7 @@ function createRobot(r) {
   title.id = `${id}-title`;
   node.setAttribute("aria-labelledby", title.id);
   node.querySelector(".rid").textContent = r.robot_id;
-  const entry = { el: node, seq: null, views: "" };
+  const entry = { el: node, seq: null, key: null, views: "" };
   robots.set(r.robot_id, entry);
   // Keep robots in a stable order (by id) so panels do not jump as they update.
   const after = [...robots.keys()].sort().find((k) => k > r.robot_id && robots.get(k).el.isConnected);
@@ -107,7 +109,9 @@ function renderFutures(fig, r, view) {
     f.append(img, el("figcaption", {}, label));
     grid.append(f);
   }
-  slot.replaceChildren(el("p", { class: "future-title" }, "Imagined future (SVP, decoded by the CoAE)"), grid);
+  const title = r.future_is_own ? "Imagined future (SVP, decoded by the CoAE)"
+    : "Imagined future of the previous request (this one's are still being decoded)";
+  slot.replaceChildren(el("p", { class: "future-title" }, title), grid);
 }
 
 function renderPlot(entry, r) {
@@ -205,7 +209,10 @@ function renderRobot(r) {
   const entry = robots.get(r.robot_id) || createRobot(r);
   const node = entry.el;
   renderTiming(entry, r); // the minute's percentiles move even without a new request
-  if (entry.seq === r.seq) return;
+  // A request's imagined frames arrive after its chunk (they never delay it): re-render then too.
+  const key = `${r.seq}/${r.future_chunk || ""}`;
+  if (entry.key === key) return;
+  entry.key = key;
   entry.seq = r.seq;
   node.dataset.seq = String(r.seq);
   node.querySelector(".instruction").textContent = `“${r.instruction}”`;

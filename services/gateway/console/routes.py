@@ -154,5 +154,6 @@ def add_console_routes(app: FastAPI, *, token: Optional[str], gateway: Callable[
             raise NotFound(f"seq: no frame {kind}/{view}/{index} of request {seq} of {robot_id!r} (replaced by a "
                            f"newer request?)", field="seq", expected="the seq of the robot's latest request",
                            received=seq)
-        # An entry's frames never change: a URL names one request's frame.
+        # A URL names one request's frame (an imagined one also names its chunk, ?chunk=, since they
+        # follow the chunk), so the browser may keep it.
         return Response(data, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=300, immutable"})

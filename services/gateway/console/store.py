@@ -48,6 +48,9 @@ class Entry:
     model: str
     timing: dict[str, float]
     jpeg: dict[tuple, bytes] = field(default_factory=dict)  # lazily encoded thumbnails
+    # The chunk whose imagined frames `future` holds: frames follow their chunk (decoded after it
+    # is answered), so until this request's arrive the entry shows the newest ones there are.
+    future_chunk: Optional[str] = None
 
     def summary(self) -> dict:
         emb = get_embodiment(self.embodiment)
@@ -56,6 +59,7 @@ class Entry:
             "instruction": self.instruction, "time": self.wall_time, "chunk_id": self.chunk_id,
             "model": self.model, "views": list(self.views),
             "future": ({v: len(fs) for v, fs in self.future.items()} if self.future else None),
+            "future_chunk": self.future_chunk, "future_is_own": self.future_chunk == self.chunk_id,
             "future_labels": list(FUTURE_LABELS),
             "actions": np.round(np.asarray(self.actions, dtype=np.float64), 4).tolist(),
             "joint_names": list(emb.joint_names) if len(emb.joint_names) == self.actions.shape[1]
@@ -122,6 +126,7 @@ class ConsoleStore:
         self.max_robots, self.window_s, self.max_samples = max_robots, window_s, max_samples
         self._lock = threading.Lock()
         self._entries: OrderedDict[str, Entry] = OrderedDict()
+        self._previous: dict[str, Entry] = {}  # each robot's entry before its latest
         self._samples: dict[str, deque] = {}
         self._seq = 0
         self.version = 0  # bumped on every record; the event stream sends when it moves
@@ -136,11 +141,20 @@ class ConsoleStore:
         rid = obs.robot_id or "default"
         with self._lock:
             self._seq += 1
+            prev = self._entries.get(rid)
+            if prev is not None:
+                # still served for a moment: a page may be loading its frames as the next request lands
+                self._previous[rid] = prev
             self._entries[rid] = Entry(
                 seq=self._seq, robot_id=rid, embodiment=obs.embodiment, instruction=obs.instruction,
                 wall_time=time.time(), views=dict(obs.images), future=frames, actions=chunk.actions,
                 execute_n=int(chunk.execute_n), dt=float(chunk.dt), chunk_id=chunk.chunk_id, model=chunk.model,
                 timing=dict(timing))
+            e = self._entries[rid]
+            if frames is not None:
+                e.future_chunk = chunk.chunk_id
+            elif prev is not None and prev.future:
+                e.future, e.future_chunk = prev.future, prev.future_chunk
             self._entries.move_to_end(rid)
             samples = self._samples.setdefault(rid, deque(maxlen=self.max_samples))
             samples.append((now, timing))
@@ -148,6 +162,19 @@ class ConsoleStore:
             while len(self._entries) > self.max_robots:
                 old, _ = self._entries.popitem(last=False)
                 self._samples.pop(old, None)
+                self._previous.pop(old, None)
+            self.version += 1
+        self._wake()
+
+    def attach_future(self, robot_id: str, chunk_id: str, frames: dict) -> None:
+        """The predicted frames of a chunk, decoded after it was answered (they follow the chunk):
+        they replace what the robot's latest entry shows unless it already has its own."""
+        with self._lock:
+            e = self._entries.get(robot_id)
+            if e is None or e.future_chunk == e.chunk_id:
+                return
+            e.future, e.future_chunk = frames, chunk_id
+            e.jpeg = {k: v for k, v in e.jpeg.items() if k[0] != "future"}  # thumbnails of the old frames
             self.version += 1
         self._wake()
 
@@ -209,6 +236,9 @@ class ConsoleStore:
         """A JPEG of entry `seq`'s view (kind 'view') or predicted frame (kind 'future'), or None
         when that entry has been replaced or has no such frame. Encoded once, then cached."""
         e = self.entry(robot_id)
+        if e is not None and e.seq != seq:
+            with self._lock:
+                e = self._previous.get(robot_id)
         if e is None or e.seq != seq:
             return None
         key = (kind, view, index)
