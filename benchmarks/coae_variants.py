@@ -40,7 +40,7 @@ def frames_of(data: str, n: int, seed: int) -> torch.Tensor:
 
 def build(variant: str):
     from geact_server.policy import Policy
-    from geact_server.training.stages import CoAEStage
+    from geact_server.training.phases import CoAEStage
 
     preset, adv = VARIANTS[variant]
     torch.manual_seed(0)

@@ -91,7 +91,7 @@ class Policy(nn.Module):
             # and a recompile mid-serving would stall a request by tens of seconds.
             self._compiled = {name: torch.compile(fn, dynamic=True) for name, fn in
                               (("encode", self._encode_core), ("decode", self._decode_core),
-                               ("plan", self._plan_core), ("act", self._act_core))}
+                               ("plan", self._plan_core), ("inverse_dynamics", self._inverse_dynamics_core))}
         self._grounding_cache = GroundingCache(opts.grounding_cache) if opts.grounding_cache else None
         self.runtime = opts
         return self
@@ -118,7 +118,7 @@ class Policy(nn.Module):
                 states = torch.zeros(b, c.svp.vlm_states, c.vlm.text_window, c.svp.vlm_dim)
                 fut = self.plan(cur, GroundingOutput(states, mask))
             if self.idm is not None:
-                self.act(cur, fut, torch.zeros(b, c.idm.action_dim), [c.embodiments[0]] * b)
+                self.inverse_dynamics(cur, fut, torch.zeros(b, c.idm.action_dim), [c.embodiments[0]] * b)
         return time.perf_counter() - t0
 
     # -- construction -----------------------------------------------------------------------
@@ -225,8 +225,9 @@ class Policy(nn.Module):
         return z[:, :, cfg.cond_frames:].float()
 
     @torch.no_grad()
-    def act(self, current: torch.Tensor, future: torch.Tensor, state: torch.Tensor, embodiments: Sequence[str],
-            generator: Optional[torch.Generator] = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def inverse_dynamics(self, current: torch.Tensor, future: torch.Tensor, state: torch.Tensor,
+                         embodiments: Sequence[str], generator: Optional[torch.Generator] = None
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
         """Stage `idm`: latents + raw proprio [B, 32] (zero-padded) -> de-normalized dense
         [B, 52, 32] and sparse [B, 2, 32] actions (still padded; unpad per embodiment)."""
         norms = [self.norm[e] for e in embodiments]
@@ -235,7 +236,7 @@ class Policy(nn.Module):
         icfg = self.idm.cfg
         noise = torch.randn(s.shape[0], icfg.action_tokens, icfg.action_dim, device=s.device, generator=generator)
         with self._autocast():
-            a = self._core("act")(current.to(self.device), future.to(self.device), s, ids, noise)
+            a = self._core("inverse_dynamics")(current.to(self.device), future.to(self.device), s, ids, noise)
         a = torch.stack([n.denormalize_actions(x, st) for n, x, st in zip(norms, a.float().cpu(), state.float().cpu())])
         d = self.cfg.idm.dense
         return a[:, :d], a[:, d:]
@@ -255,8 +256,8 @@ class Policy(nn.Module):
                    noise: torch.Tensor) -> torch.Tensor:
         return one_step(self.svp, current, ctx, mask, noise=noise)
 
-    def _act_core(self, current: torch.Tensor, future: torch.Tensor, state: torch.Tensor, ids: torch.Tensor,
-                  noise: torch.Tensor) -> torch.Tensor:
+    def _inverse_dynamics_core(self, current: torch.Tensor, future: torch.Tensor, state: torch.Tensor,
+                               ids: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         ctx = self.idm.visual_context(current, future)
         return sample_actions(self.idm, state, ids, ctx, steps=self.cfg.idm_steps, noise=noise,
                               cache_context=self.runtime.idm_kv_cache)
@@ -302,7 +303,7 @@ class Policy(nn.Module):
         future = timed("svp", self.plan, current, grounding, generator=gen)
         state = torch.zeros(1, self.cfg.idm.action_dim)
         state[0, : spec.dof] = torch.from_numpy(np.asarray(obs.state, dtype=np.float32))
-        dense, sparse = timed("idm", self.act, current, future, state, [obs.embodiment], generator=gen)
+        dense, sparse = timed("idm", self.inverse_dynamics, current, future, state, [obs.embodiment], generator=gen)
         future_frames = None
         if return_future:
             frames_out = timed("decode", self.decode, future[0])  # [V, 6, H, W, 3]

@@ -61,7 +61,7 @@ class RecipeConfig:
 
 
 # CoAE: no PatchGAN (3x the step cost, benchmarks/coae_variants.py); the saturation-weighted term
-# makes the small coloured cubes survive compression (training/stages.py colour_saliency).
+# makes the small coloured cubes survive compression (training/phases.py colour_saliency).
 _NO_ADV = ("--adv-weight", "0", "--colour-weight", "1.0")
 
 RECIPES: Registry[RecipeConfig] = Registry("recipe")

@@ -28,7 +28,7 @@ from geact_server.data import TrainingData, collate, open_sources
 from geact_server.normalization import arm_joint_mask
 from geact_server.objectives.action_flow import sample_actions
 from geact_server.policy import Policy
-from geact_server.training.stages import encode_clip
+from geact_server.training.phases import encode_clip
 
 
 @torch.no_grad()

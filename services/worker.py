@@ -125,7 +125,7 @@ class Worker:
     """Serves its kind's stages on an open session; `stop()` is graceful and idempotent."""
 
     def __init__(self, settings: WorkerSettings, policy: Any = None):
-        from services.stages import HANDLERS
+        from services.handlers import HANDLERS
 
         self.settings = settings
         self.worker_id = settings.resolved_id()

@@ -1,7 +1,7 @@
-"""Training stages (App. B): `coae`, `svp`, `idm`, `cotrain` (KASO, Algorithm 1).
+"""Training phases (App. B): `coae`, `svp`, `idm`, `cotrain` (KASO, Algorithm 1).
 
     optim.py   AdamW (0.9, 0.95), wd 1e-5, clip 1.0, warmup (+ SVP linear decay), ZeRO-1
-    stages.py  one class per stage: loss terms and backward (DDP-safe MeanFlow JVP)
+    phases.py  one class per phase: loss terms and backward (DDP-safe MeanFlow JVP)
     state.py   training state in safetensors + JSON (never pickle)
     loop.py    Trainer: log.jsonl, progress bar, checkpoints, exact resume, torchrun
     cli.py     `geact train ...` (register(app))

@@ -32,7 +32,7 @@ def register(app: typer.Typer) -> None:
               lr: Optional[float] = typer.Option(None), warmup: Optional[int] = typer.Option(None, min=0),
               cooldown: Optional[float] = typer.Option(
                   None, min=0, help="final linear decay of the rate to 0 over the last N steps, or this fraction "
-                  "of --steps if < 1 (default: svp 0.1, App. B.3; other stages 0)"),
+                  "of --steps if < 1 (default: svp 0.1, App. B.3; other phases 0)"),
               bf16: bool = typer.Option(False, help="bf16 autocast"), seed: int = typer.Option(0),
               variant: str = typer.Option("kaso", help=f"cotrain only: one of {list(VARIANTS)}"),
               log_every: int = typer.Option(10, min=1), ckpt_every: int = typer.Option(500, min=1),
@@ -53,7 +53,7 @@ def register(app: typer.Typer) -> None:
               workers: int = typer.Option(0, min=0, hidden=True),
               keep_decoded: int = typer.Option(0, min=0, help="episodes kept decoded in memory"),
               progress: bool = typer.Option(True, "--progress/--no-progress")) -> None:
-        """Train one stage (App. B recipes); multi-GPU: `torchrun --nproc-per-node N -m geact_cli train ...`."""
+        """Train one phase (App. B recipes); multi-GPU: `torchrun --nproc-per-node N -m geact_cli train ...`."""
         from geact_proto.dataset import DatasetError
 
         from geact_server.data.samples import NoUsableSamples

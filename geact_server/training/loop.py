@@ -1,4 +1,4 @@
-"""The training loop shared by all stages: data -> stage.backward -> (all-reduce) -> clip -> AdamW,
+"""The training loop shared by all phases: data -> stage.backward -> (all-reduce) -> clip -> AdamW,
 a JSONL log of every loss term, a progress bar, periodic checkpoints and exact resume.
 
     <out>/log.jsonl                         one line per logged step
@@ -30,7 +30,7 @@ from geact_server.models.coae_transfer import TRANSFER_INITS
 from geact_server.normalization import NormStats
 from geact_server.policy import Policy
 from geact_server.training.optim import GRAD_CLIP, build_optimizer, cooldown_steps, lr_at, set_lr
-from geact_server.training.stages import STAGE_CLASSES, CoAEStage, compute_latent_stats
+from geact_server.training.phases import STAGE_CLASSES, CoAEStage, compute_latent_stats
 from geact_server.training.state import load_train_state, module_state, optimizer_load, restore_rng, save_train_state
 
 # Paper recipes (App. B.3-B.5); CoAE's are not given in the paper (ours).
@@ -68,7 +68,7 @@ class TrainConfig:
     teachers: dict = field(default_factory=dict)  # name -> local dir (coae alignment)
     p_goal: float = 0.05
     adv_weight: float = 0.1
-    colour_weight: float = 0.0  # coae: saturation-weighted reconstruction term (stages.colour_saliency)
+    colour_weight: float = 0.0  # coae: saturation-weighted reconstruction term (phases.colour_saliency)
     workers: int = 0
     keep_decoded: int = 0
     keep_checkpoints: int = 3
@@ -136,7 +136,7 @@ class Trainer:
             notes.append(f"CoAE initialized from the DC-AE at {cfg.init_dcae} ({cfg.dcae_transfer} transfer)")
         self.policy = policy.to(self.device)
         self._install_norm_stats()
-        # 3. stage, samples, optimizers
+        # 3. phase, samples, optimizers
         self.stage = self._build_stage()
         self.stage.notes[:0] = notes  # into the start event of log.jsonl, and printed once
         if self.rank == 0:
@@ -167,7 +167,7 @@ class Trainer:
 
     def _install_norm_stats(self) -> None:
         """Stats computed from the data, unless the init checkpoint already carries non-identity
-        stats for that embodiment (the downstream stages must use the stats the IDM was trained on)."""
+        stats for that embodiment (the downstream phases must use the stats the IDM was trained on)."""
         pc = self.policy.cfg
         computed = compute_norm_stats(self.sources, pc.action_frame, pc.schedule.horizon)
         ident = NormStats.identity()
@@ -226,7 +226,7 @@ class Trainer:
             o.zero_grad(set_to_none=True)
 
     def sync_grads(self) -> None:
-        """Average gradients across ranks (stages that DDP does not wrap)."""
+        """Average gradients across ranks (phases that DDP does not wrap)."""
         if self.world == 1 or not self.stage.manual_sync:
             return
         for params in self.param_groups.values():

@@ -1,5 +1,5 @@
 """Optimizer and learning-rate schedule of appendix B: AdamW (0.9, 0.95), weight decay 1e-5,
-gradient clip 1.0, and "a constant learning rate after a linear warmup" for every stage; SVP
+gradient clip 1.0, and "a constant learning rate after a linear warmup" for every phase; SVP
 pretraining adds "decayed linearly to zero at the end of pretraining", read as a final cooldown:
 the rate stays constant and falls linearly to zero over the last `cooldown` steps (docs/training.md,
 "Paper fidelity"). Appendix B names DeepSpeed ZeRO stage 2; we offer ZeRO-1 (optimizer state only)."""

@@ -27,7 +27,7 @@ import numpy as np
 from geact_proto import DENSE_ACTIONS, ActionChunk, Observation, ProtocolError, ValidationFailure
 
 from robot_client.control.metrics import EpisodeResult
-from robot_client.control.policy import Policy, PolicyGaveUp
+from robot_client.control.policy import ControlPolicy, PolicyGaveUp
 from robot_client.sim.env import VIEWS, SimEnv
 from robot_client.sim.robot import EMBODIMENT
 from robot_client.sim.scene import CONTROL_DT
@@ -90,8 +90,8 @@ def check_chunk(chunk: ActionChunk) -> ActionChunk:
 
 
 class SimLoop:
-    def __init__(self, env: SimEnv, policy: Policy, resolve: Callable[[str], Goal], config: LoopConfig = LoopConfig(),
-                 *, video=None, hook: StepHook | None = None, recorder=None):
+    def __init__(self, env: SimEnv, policy: ControlPolicy, resolve: Callable[[str], Goal],
+                 config: LoopConfig = LoopConfig(), *, video=None, hook: StepHook | None = None, recorder=None):
         """`recorder`: a RerunRecorder (or anything with its hooks), called from this thread only."""
         self.env, self.policy, self.resolve, self.cfg = env, policy, resolve, config
         self.video, self.hook, self.recorder = video, hook, recorder

@@ -26,7 +26,7 @@ class PolicyGaveUp(RuntimeError):
     """The policy cannot act in this state at all (the expert has no plan): end the episode."""
 
 
-class Policy(Protocol):
+class ControlPolicy(Protocol):
     name: str
     remote: bool  # True: act() may run in a worker thread (it never touches the sim)
 

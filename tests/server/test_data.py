@@ -196,7 +196,7 @@ def test_sampler_resumes_and_splits_ranks():
 def test_latent_cache_invalidated_when_coae_changes(tmp_path):
     ds = make_dataset(tmp_path / "small", episodes=1, length=12)
     from geact_server.models.coae import CoAE
-    from geact_server.training.stages import encode_clip
+    from geact_server.training.phases import encode_clip
 
     torch.manual_seed(0)
     coae = CoAE(get_preset("debug").coae).eval()

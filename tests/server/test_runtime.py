@@ -91,8 +91,8 @@ def test_compiled_idm_matches_eager():
     for p in (eager, compiled):  # a non-zero head, the same in both
         torch.manual_seed(1)
         torch.nn.init.normal_(p.idm.out.proj.weight, std=0.1)
-    want = eager.act(cur, fut, state, ["aloha"], generator=torch.Generator().manual_seed(3))
-    got = compiled.act(cur, fut, state, ["aloha"], generator=torch.Generator().manual_seed(3))
+    want = eager.inverse_dynamics(cur, fut, state, ["aloha"], generator=torch.Generator().manual_seed(3))
+    got = compiled.inverse_dynamics(cur, fut, state, ["aloha"], generator=torch.Generator().manual_seed(3))
     assert want[0].abs().max() > 0
     torch.testing.assert_close(got, want, rtol=0, atol=1e-4)
 

@@ -38,7 +38,7 @@ class FakePolicy:
              generator: Optional[torch.Generator] = None) -> torch.Tensor:
         return latents.expand(-1, -1, 6, -1, -1).clone()
 
-    def act(self, current, future, state, embodiments, generator=None):
+    def inverse_dynamics(self, current, future, state, embodiments, generator=None):
         b = current.shape[0]
         # As in a network, a large enough input overflows float32: |future| > 3.4e8 gives inf actions.
         gain = (future.float().abs().amax(dim=(1, 2, 3, 4)) * 1e30).view(b, 1, 1)

@@ -234,7 +234,7 @@ def test_worker_metrics_endpoint(workers):
 @pytest.mark.timeout(600)
 def test_real_model_edge_cases_are_refused_by_name(debug_policy):
     """What only the real debug model would show: the checks stop these before the model runs."""
-    from services.stages import HANDLERS
+    from services.handlers import HANDLERS
 
     h = {s: HANDLERS[s](debug_policy) for s in HANDLERS}
 

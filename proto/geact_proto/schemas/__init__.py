@@ -3,9 +3,7 @@
 from geact_proto.schemas._base import WireModel, WirePart, is_error_reply, new_request_id, raise_if_error
 from geact_proto.schemas.action import ActionChunk
 from geact_proto.schemas.futures import PredictedFrames
-from geact_proto.schemas.metadata import ChunkInfo, EmbodimentInfo, Metadata
-from geact_proto.schemas.observation import Observation
-from geact_proto.schemas.stages import (
+from geact_proto.schemas.hops import (
     DecodeRequest,
     DecodeResult,
     EncodeRequest,
@@ -19,6 +17,8 @@ from geact_proto.schemas.stages import (
     StageRequest,
     StageResult,
 )
+from geact_proto.schemas.metadata import ChunkInfo, EmbodimentInfo, Metadata
+from geact_proto.schemas.observation import Observation
 from geact_proto.schemas.wire_error import WireError, error_packb
 
 __all__ = [

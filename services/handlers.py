@@ -181,8 +181,9 @@ class IdmHandler(StageHandler):
         state = torch.zeros(len(reqs), MAX_ACTION_DIM)
         for i, r in enumerate(reqs):
             state[i, : r.state.shape[0]] = torch.from_numpy(np.array(r.state, dtype=np.float32))  # writable copy
-        dense, sparse = self.policy.act(_float32([r.latents for r in reqs]), _float32([r.future for r in reqs]),
-                                        state, [r.embodiment for r in reqs])
+        dense, sparse = self.policy.inverse_dynamics(_float32([r.latents for r in reqs]),
+                                                     _float32([r.future for r in reqs]),
+                                                     state, [r.embodiment for r in reqs])
         out: list[IdmResult | ProtocolError] = []
         for i, r in enumerate(reqs):
             dof = get_embodiment(r.embodiment).dof

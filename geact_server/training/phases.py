@@ -1,4 +1,4 @@
-"""The four training stages. Each `Stage.backward(batch)` runs the forward and backward passes of
+"""The four training phases. Each phase's `backward(batch)` runs the forward and backward passes of
 one optimizer step and returns the loss terms to log; the Trainer syncs, clips and steps.
 
 Per-sample randomness (flow times, noises, goal-frame draws, augmentations) is drawn from a
@@ -182,7 +182,7 @@ def colour_saliency(images: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def compute_latent_stats(coae, data, max_samples: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-channel mean/std of raw (unstandardized) latents over evenly spaced stage-coae rows;
+    """Per-channel mean/std of raw (unstandardized) latents over evenly spaced coae-phase rows;
     deterministic (no RNG), so checkpoints of a resumed run match an uninterrupted one."""
     was = coae.training
     coae.eval()
