@@ -13,6 +13,8 @@ import time
 
 import numpy as np
 
+from geact_proto import percentiles
+
 import robot_client  # noqa: F401  (MUJOCO_GL=egl before mujoco loads)
 from robot_client.sim.env import SimEnv
 from robot_client.tasks import OOD, get_task
@@ -46,11 +48,8 @@ def main() -> None:
             render_ms.append((t2 - t1) * 1e3)
     total = np.add(step_ms, render_ms)
 
-    def pct(x) -> dict:
-        return {"p50": round(float(np.percentile(x, 50)), 2), "p90": round(float(np.percentile(x, 90)), 2)}
-
-    out = {"task": args.task, "iters": args.iters, "ood": args.ood, "step_ms": pct(step_ms),
-           "render3_ms": pct(render_ms), "total_ms": pct(total), "target_p50_ms": 25.0,
+    out = {"task": args.task, "iters": args.iters, "ood": args.ood, "step_ms": percentiles(step_ms),
+           "render3_ms": percentiles(render_ms), "total_ms": percentiles(total), "target_p50_ms": 25.0,
            "meets_target": bool(np.percentile(total, 50) <= 25.0)}
     if args.json:
         print(json.dumps(out))

@@ -10,7 +10,7 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
-from geact_proto import Observation, get_embodiment
+from geact_proto import Observation, get_embodiment, percentiles
 
 from geact_server.objectives.action_flow import action_fm_loss
 from geact_server.objectives.meanflow import flow_matching_loss, meanflow_loss
@@ -19,6 +19,7 @@ from geact_server.sampling import euler_v, one_step
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16}
 INSTRUCTION_TOKENS = 24  # training-step benchmark: tokens of a typical step caption
+STAGES = ("grounding", "encode", "plan", "idm", "total")  # Policy.infer's timing_ms keys, as the served path's
 
 
 def synthetic_observation(embodiment: str = "aloha", seed: int = 0,
@@ -28,10 +29,6 @@ def synthetic_observation(embodiment: str = "aloha", seed: int = 0,
     images = {v: rng.integers(0, 256, (256, 384, 3), dtype=np.uint8) for v in spec.views}
     return Observation(embodiment=embodiment, instruction=instruction, images=images,
                        state=rng.normal(0, 0.1, spec.dof).astype(np.float32))
-
-
-def _pct(xs: list[float]) -> dict:
-    return {"p50_ms": round(float(np.percentile(xs, 50)), 2), "p90_ms": round(float(np.percentile(xs, 90)), 2)}
 
 
 def _time(fn: Callable[[], object], repeats: int) -> list[float]:
@@ -60,7 +57,7 @@ def bench_inference(policy: Policy, dtype: str, repeats: int, euler_steps: int, 
     policy.autocast_dtype = DTYPES[dtype]
     obs = synthetic_observation()
     policy.infer(obs, seed=0)  # warm-up (allocator, kernels)
-    stages: dict[str, list[float]] = {k: [] for k in ("grounding", "encode", "svp", "idm", "total")}
+    stages: dict[str, list[float]] = {k: [] for k in STAGES}
     for i in range(repeats):
         chunk = policy.infer(obs, seed=i)
         for k in stages:
@@ -75,8 +72,9 @@ def bench_inference(policy: Policy, dtype: str, repeats: int, euler_steps: int, 
         ctx, mask = policy.svp.context(g.states, g.mask)
         one = _time(lambda: one_step(policy.svp, cur, ctx, mask), max(3, repeats // 2))
         multi = _time(lambda: euler_v(policy.svp, cur, ctx, mask, steps=euler_steps), 2)
-    return {"preset": policy.cfg.name, "dtype": dtype, "stages": {k: _pct(v) for k, v in stages.items()},
-            "svp_one_step_ms": _pct(one)["p50_ms"], f"svp_euler{euler_steps}_ms": _pct(multi)["p50_ms"],
+    return {"preset": policy.cfg.name, "dtype": dtype, "stages": {k: percentiles(v) for k, v in stages.items()},
+            "svp_one_step_ms": percentiles(one, (50,))["p50"],
+            f"svp_euler{euler_steps}_ms": percentiles(multi, (50,))["p50"],
             "svp_one_step_speedup": round(float(np.median(multi) / np.median(one)), 1),
             "peak_rss_mb": round(peak_rss_mb(), 1)}
 

@@ -9,10 +9,11 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from geact_server.bench import synthetic_observation
+from geact_proto import percentiles
+
+from geact_server.bench import STAGES, synthetic_observation
 from geact_server.policy import Policy
 
-STAGES = ("grounding", "encode", "svp", "idm", "total")
 BURST = 5
 
 
@@ -51,8 +52,7 @@ def bench_runtimes(preset: str, runtimes: list[str], repeats: int = 20,
     base = next(iter(policies), None)
     rows = {}
     for name in policies:
-        p50 = {k: round(float(np.median(v)), 1) for k, v in times[name].items()}
-        rows[name] = {"p50_ms": p50, "p90_total_ms": round(float(np.percentile(times[name]["total"], 90)), 1),
+        rows[name] = {"stages": {k: percentiles(v, digits=1) for k, v in times[name].items()},
                       "speedup": round(_ratio(times[base]["total"], times[name]["total"]), 2),
                       "max_abs_action_diff": float(np.abs(actions[name] - actions[base]).max()),
                       "warmup_s": warmup_s[name]}

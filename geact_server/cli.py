@@ -99,7 +99,7 @@ def bench(preset: str = typer.Option("small", help=PRESET_HELP, callback=_preset
         t.add_column("p50 ms", justify="right")
         t.add_column("p90 ms", justify="right")
         for k, v in r["stages"].items():
-            t.add_row(k, f"{v['p50_ms']:.1f}", f"{v['p90_ms']:.1f}")
+            t.add_row(k, f"{v['p50']:.1f}", f"{v['p90']:.1f}")
         console.print(t)
         console.print(f"one-step SVP {r['svp_one_step_ms']:.1f} ms vs {euler_steps}-step Euler "
                       f"{r[f'svp_euler{euler_steps}_ms']:.1f} ms: [bold]{r['svp_one_step_speedup']}x[/bold]; "
@@ -116,13 +116,13 @@ def bench(preset: str = typer.Option("small", help=PRESET_HELP, callback=_preset
 def _print_runtimes(side: dict) -> None:
     t = Table(title=f"preset {side['preset']}: runtimes side by side ({side['repeats']} calls each, "
                     f"interleaved in bursts of 5, fp32, p50 ms)")
-    for col in ("runtime", "grounding", "encode", "svp", "idm", "total", "p90", f"vs {side['baseline']}",
+    for col in ("runtime", "grounding", "encode", "plan", "idm", "total", "p90", f"vs {side['baseline']}",
                 "max |action diff|", "warm-up s"):
         t.add_column(col, justify="left" if col == "runtime" else "right")
     for name, r in side["runtimes"].items():
-        p = r["p50_ms"]
-        t.add_row(name, *(f"{p[k]:.1f}" for k in ("grounding", "encode", "svp", "idm", "total")),
-                  f"{r['p90_total_ms']:.1f}", f"{r['speedup']:.2f}x", f"{r['max_abs_action_diff']:.1e}",
+        st = r["stages"]
+        t.add_row(name, *(f"{st[k]['p50']:.1f}" for k in ("grounding", "encode", "plan", "idm", "total")),
+                  f"{st['total']['p90']:.1f}", f"{r['speedup']:.2f}x", f"{r['max_abs_action_diff']:.1e}",
                   f"{r['warmup_s']:.1f}")
     console.print(t)
     for name, why in side["unavailable"].items():

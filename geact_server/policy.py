@@ -299,7 +299,7 @@ class Policy(nn.Module):
         frames = torch.from_numpy(np.ascontiguousarray(obs.stacked_images()))[None]  # [1, V, H, W, 3]
         grounding = timed("grounding", self.ground, frames[:, 0], [obs.instruction])
         current = timed("encode", self.encode, frames)
-        future = timed("svp", self.plan, current, grounding, generator=gen)
+        future = timed("plan", self.plan, current, grounding, generator=gen)
         state = torch.zeros(1, self.cfg.idm.action_dim)
         state[0, : spec.dof] = torch.from_numpy(np.asarray(obs.state, dtype=np.float32))
         dense, sparse = timed("idm", self.act, current, future, state, [obs.embodiment], generator=gen)

@@ -37,7 +37,7 @@ def main() -> None:
     import httpx
     import torch
 
-    from geact_proto import packb
+    from geact_proto import packb, percentiles
 
     from geact_server.bench import synthetic_observation
     from geact_server.policy import Policy
@@ -93,8 +93,7 @@ def main() -> None:
     finally:
         stack.stop()
     out = {"preset": a.preset, "max_wait_ms": a.max_wait_ms, "replicas": a.replicas or "1 each",
-           "inprocess_p50_ms": round(float(np.median(inproc)), 1),
-           "act_p50_ms": round(float(np.median(served)), 1), "act_p90_ms": round(float(np.percentile(served, 90)), 1),
+           "inprocess_ms": percentiles(inproc, (50,), digits=1), "act_ms": percentiles(served, digits=1),
            "overhead_ratio": round(float(np.median(served) / np.median(inproc)), 3),
            "one_robot_rps": round(one_rps, 2), f"{a.robots}_robots_rps": round(many_rps, 2),
            "throughput_ratio": round(many_rps / one_rps, 2)}

@@ -6,15 +6,20 @@ install it alone (docs/design.md section 5.4).
 
 from geact_proto.codec import ARRAY_EXT_CODE, DEFAULT_MAX_BYTES, DTYPE_NAMES, decode_array, encode_array, packb, unpackb
 from geact_proto.constants import (
+                               CHUNK_SPAN,
                                CONTROL_HZ,
                                DENSE_ACTIONS,
+                               DENSE_KEYFRAME_OFFSETS,
+                               DENSE_KEYFRAMES,
                                DT,
                                EXECUTE_N,
                                IMAGE_SIZE,
+                               KEYFRAME_STRIDE,
                                MAX_ACTION_DIM,
                                MAX_INSTRUCTION_CHARS,
                                PREDICTED_FRAMES,
                                PROTOCOL_VERSION,
+                               SPARSE_ACTION_ROWS,
                                SPARSE_ACTIONS,
 )
 from geact_proto.embodiments import (
@@ -86,6 +91,7 @@ from geact_proto.schemas import (
                                is_error_reply,
                                raise_if_error,
 )
+from geact_proto.stats import percentiles
 
 __all__ = [
     # errors
@@ -93,8 +99,9 @@ __all__ = [
     "ProtocolError", "ProtocolMismatch", "RequestTimeout", "StageTimeout", "StageUnavailable", "Unauthenticated",
     "UnsupportedMedia", "ValidationFailure", "error_from_envelope",
     # constants
-    "CONTROL_HZ", "DENSE_ACTIONS", "DT", "EXECUTE_N", "IMAGE_SIZE", "MAX_ACTION_DIM", "MAX_INSTRUCTION_CHARS",
-    "PREDICTED_FRAMES", "PROTOCOL_VERSION", "SPARSE_ACTIONS",
+    "CHUNK_SPAN", "CONTROL_HZ", "DENSE_ACTIONS", "DENSE_KEYFRAME_OFFSETS", "DENSE_KEYFRAMES", "DT", "EXECUTE_N",
+    "IMAGE_SIZE", "KEYFRAME_STRIDE", "MAX_ACTION_DIM", "MAX_INSTRUCTION_CHARS", "PREDICTED_FRAMES",
+    "PROTOCOL_VERSION", "SPARSE_ACTION_ROWS", "SPARSE_ACTIONS",
     # codec
     "ARRAY_EXT_CODE", "DEFAULT_MAX_BYTES", "DTYPE_NAMES", "decode_array", "encode_array", "packb", "unpackb",
     # embodiments
@@ -109,4 +116,6 @@ __all__ = [
     "EncodeResult", "GroundingRequest", "GroundingResult", "IdmRequest", "IdmResult", "Metadata", "Observation",
     "PlanRequest", "PlanResult", "StageRequest", "StageResult", "WireError", "WireModel", "error_packb",
     "is_error_reply", "raise_if_error",
+    # stats
+    "percentiles",
 ]

@@ -19,8 +19,18 @@ IMAGE_SIZE: Final[tuple[int, int]] = (256, 384)
 # plus two sparse actions that partition the rest of the clip.
 DENSE_ACTIONS: Final[int] = 52
 SPARSE_ACTIONS: Final[int] = 2
+# Dense keyframes every H / N_d = 52 / 4 = 13 actions (eq. 6): f0+13, f0+26, f0+39, f0+52.
+KEYFRAME_STRIDE: Final[int] = 13
+DENSE_KEYFRAMES: Final[int] = DENSE_ACTIONS // KEYFRAME_STRIDE  # N_d = 4
+DENSE_KEYFRAME_OFFSETS: Final[tuple[int, ...]] = tuple(KEYFRAME_STRIDE * j for j in range(1, DENSE_KEYFRAMES + 1))
 # Predicted visual frames per view: the 4 dense + 2 sparse keyframes.
-PREDICTED_FRAMES: Final[int] = 6
+PREDICTED_FRAMES: Final[int] = DENSE_KEYFRAMES + SPARSE_ACTIONS
+# Where a planner without a clip end (the sim's scripted expert) takes the sparse actions: rows of a
+# 0-based action trajectory KEYFRAME_STRIDE apart after the last dense row (51): (64, 77). A chunk
+# then spans CHUNK_SPAN = 52 + 2 * 13 = 78 rows.
+SPARSE_ACTION_ROWS: Final[tuple[int, ...]] = tuple(DENSE_ACTIONS - 1 + KEYFRAME_STRIDE * k
+                                                   for k in range(1, SPARSE_ACTIONS + 1))
+CHUNK_SPAN: Final[int] = DENSE_ACTIONS + KEYFRAME_STRIDE * SPARSE_ACTIONS
 
 # The robot executes the first 30 dense actions, then asks again (receding horizon).
 EXECUTE_N: Final[int] = 30

@@ -24,7 +24,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from geact_proto import DENSE_ACTIONS, ActionChunk, Observation, ProtocolError, ValidationFailure
+from geact_proto import DENSE_ACTIONS, IMAGE_SIZE, ActionChunk, Observation, ProtocolError, ValidationFailure
 
 from robot_client.control.metrics import EpisodeResult
 from robot_client.control.policy import Policy, PolicyGaveUp
@@ -67,7 +67,7 @@ class LoopConfig:
 
 
 def _black() -> dict[str, np.ndarray]:
-    return {v: np.zeros((256, 384, 3), np.uint8) for v in VIEWS}
+    return {v: np.zeros((*IMAGE_SIZE, 3), np.uint8) for v in VIEWS}
 
 
 def observe(env: SimEnv, instruction: str, robot_id: str, images: dict | None = None) -> Observation:

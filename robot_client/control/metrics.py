@@ -6,6 +6,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from geact_proto import percentiles
+
 
 @dataclass
 class EpisodeResult:
@@ -24,16 +26,9 @@ class EpisodeResult:
 
     def to_json(self) -> dict:
         d = asdict(self)
-        d["latency_ms"] = percentiles(self.latencies_ms)
+        d["latency_ms"] = percentiles(self.latencies_ms, digits=3)
         del d["latencies_ms"]
         return d
-
-
-def percentiles(xs: list[float]) -> dict[str, float | None]:
-    if not xs:
-        return {"p50": None, "p90": None}
-    a = np.asarray(xs)
-    return {"p50": round(float(np.percentile(a, 50)), 3), "p90": round(float(np.percentile(a, 90)), 3)}
 
 
 def summarize(task: str, results: list[EpisodeResult]) -> dict:
@@ -45,7 +40,7 @@ def summarize(task: str, results: list[EpisodeResult]) -> dict:
         "success_rate": sum(r.success for r in results) / n if n else 0.0,
         "follow_score": sum(r.follow for r in results) / n if n else 0.0,
         "mean_steps": float(np.mean([r.steps for r in results])) if n else 0.0,
-        "latency_ms": percentiles(lat),
+        "latency_ms": percentiles(lat, digits=3),
         "per_episode": [r.to_json() for r in results],
     }
 

@@ -13,7 +13,15 @@ from typing import Callable, Optional, Protocol
 
 import numpy as np
 
-from geact_proto import DENSE_ACTIONS, EXECUTE_N, SPARSE_ACTIONS, ActionChunk, Observation, ProtocolError
+from geact_proto import (
+    CHUNK_SPAN,
+    DENSE_ACTIONS,
+    EXECUTE_N,
+    SPARSE_ACTION_ROWS,
+    ActionChunk,
+    Observation,
+    ProtocolError,
+)
 
 from robot_client.experts import make_expert
 from robot_client.sim.env import SimEnv
@@ -63,10 +71,10 @@ class ScriptedPolicy:
         if not self.expert.done and i + self.execute_n >= len(self.traj):
             self._plan()
             i = 0
-        rows = np.arange(i, i + DENSE_ACTIONS + 13 * SPARSE_ACTIONS)
+        rows = np.arange(i, i + CHUNK_SPAN)  # the dense rows, then the sparse ones KEYFRAME_STRIDE apart (eq. 6)
         ahead = self.traj[np.minimum(rows, len(self.traj) - 1)]
         ms = (time.perf_counter() - start) * 1e3
-        return ActionChunk(actions=ahead[:DENSE_ACTIONS], sparse_actions=ahead[DENSE_ACTIONS + 12::13][:SPARSE_ACTIONS],
+        return ActionChunk(actions=ahead[:DENSE_ACTIONS], sparse_actions=ahead[list(SPARSE_ACTION_ROWS)],
                            execute_n=self.execute_n, timing_ms={"plan": ms, "total": ms}, model="scripted-expert",
                            robot_id=obs.robot_id)
 

@@ -15,9 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from geact_proto import CONTROL_HZ, IMAGE_SIZE
+from geact_proto import CONTROL_HZ, IMAGE_SIZE, KEYFRAME_STRIDE  # dense keyframes at f0+13, 26, 39, 52 (eq. 6)
 
-KEYFRAME_STRIDE = 13  # dense keyframes at f0+13, 26, 39, 52 (eq. 6)
 WAIT_S = 10.0  # a step whose chunk's frames are still being fetched is written blank after this
 MAX_QUEUED = 120  # steps held for their frames before write() waits for the oldest fetch
 

@@ -10,8 +10,9 @@ import sys
 import time
 from typing import Optional, TextIO
 
+from geact_proto import percentiles
+
 from robot_client.control.metrics import EpisodeResult
-from robot_client.eval.stats import percentiles
 from robot_client.eval.suites import Case
 
 

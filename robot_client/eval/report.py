@@ -30,8 +30,10 @@ import json
 from pathlib import Path
 from typing import Optional
 
+from geact_proto import percentiles
+
 from robot_client.control.metrics import EpisodeResult, summarize
-from robot_client.eval.stats import mean_or_none, percentiles, wilson
+from robot_client.eval.stats import mean_or_none, wilson
 from robot_client.seeds import RECORD_SEED_BASE
 
 SCHEMA = "geact-eval/1"
@@ -41,10 +43,9 @@ FILES = ("results.json", "results.md", "results.png")
 def _stress(per_episode: list[dict]) -> dict:
     sw = [s for e in per_episode for s in e["extra"].get("switches", [])]
     red = [s["redirect_s"] for s in sw if s["redirect_s"] is not None]
-    mean = mean_or_none(red)
     return {"switches_expected": sum(int(e["extra"].get("switches_expected", 0)) for e in per_episode),
             "switches_fired": len(sw), "redirected": len(red),
-            "redirect_s": {"mean": None if mean is None else round(mean, 3), **percentiles(red)},
+            "redirect_s": percentiles(red, digits=3, extra=("mean",)),
             "abandoned_contacts": sum(int(s["abandoned_contacts"]) for s in sw)}
 
 

@@ -2,8 +2,8 @@
 
 With 10-50 episodes per task a bare success rate hides how little it says; the Wilson score
 interval stays inside [0, 1] and is informative at 0/n and n/n, where the normal (Wald) interval
-collapses to a point. Latency percentiles are control.metrics' (one definition for simulate,
-stress and eval).
+collapses to a point. Latency percentiles are geact_proto.percentiles (one definition for the
+whole stack).
 """
 
 from __future__ import annotations
@@ -11,9 +11,7 @@ from __future__ import annotations
 import math
 from typing import Optional, Sequence
 
-from robot_client.control.metrics import percentiles
-
-__all__ = ["Z95", "wilson", "percentiles", "mean_or_none"]
+__all__ = ["Z95", "wilson", "mean_or_none"]
 
 Z95 = 1.959963984540054  # two-sided 95% standard-normal quantile
 

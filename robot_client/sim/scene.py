@@ -14,6 +14,8 @@ from typing import Literal
 
 import mujoco
 
+from geact_proto import DT, IMAGE_SIZE
+
 from robot_client.sim.assets import aloha_asset_dir
 from robot_client.sim.meshes import DECIMATE, decimated
 
@@ -25,7 +27,7 @@ COLOURS: dict[str, tuple[float, float, float]] = {
 
 # 30 Hz control (paper sec. 3) with 16 physics substeps: 2.08 ms is close to MuJoCo's default
 # 2 ms, which the gym-aloha gains were tuned at.
-CONTROL_DT = 1.0 / 30.0
+CONTROL_DT = DT
 SUBSTEPS = 16
 TIMESTEP = CONTROL_DT / SUBSTEPS
 
@@ -185,7 +187,7 @@ def scene_xml(spec: SceneSpec) -> str:
   <option timestep="{TIMESTEP}" cone="elliptic" impratio="10" integrator="implicitfast"/>
   <include file="{assets / 'vx300s_dependencies.xml'}"/>
   <visual><quality shadowsize="0" offsamples="0"/><headlight ambient="{amb} {amb} {amb}"/>
-    <global offwidth="384" offheight="256"/></visual>
+    <global offwidth="{IMAGE_SIZE[1]}" offheight="{IMAGE_SIZE[0]}"/></visual>
   <asset>{table_asset}</asset>
   <worldbody>
     {_lights_xml(spec.lighting)}

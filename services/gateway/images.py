@@ -18,7 +18,8 @@ from geact_proto.schemas._arrays import describe
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC = b"\xff\xd8\xff"
-EXPECTED = "a base64 JPEG or PNG (JSON), JPEG/PNG bytes or a uint8 [256, 384, 3] array (msgpack)"
+EXPECTED = (f"a base64 JPEG or PNG (JSON), JPEG/PNG bytes or a uint8 [{IMAGE_SIZE[0]}, {IMAGE_SIZE[1]}, 3] array "
+            "(msgpack)")
 
 
 def _b64(text: str, field: str) -> bytes:

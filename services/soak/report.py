@@ -18,19 +18,11 @@ from __future__ import annotations
 from collections import Counter
 from typing import Any, Optional
 
-import numpy as np
+from geact_proto import percentiles
 
 RECOVERY_S = 1.0  # service back within this long of the replacement's liveliness token
 SLACK_S = 1.0  # a failed request returns within its stage timeout + this
-
-
-def _pct(values: list[float]) -> dict[str, Optional[float]]:
-    if not values:
-        return {"p50": None, "p90": None, "p99": None, "max": None, "mean": None}
-    a = np.asarray(values)
-    return {"p50": round(float(np.percentile(a, 50)), 1), "p90": round(float(np.percentile(a, 90)), 1),
-            "p99": round(float(np.percentile(a, 99)), 1), "max": round(float(a.max()), 1),
-            "mean": round(float(a.mean()), 1)}
+LATENCY = dict(qs=(50, 90, 99), digits=1, extra=("max", "mean"))  # latency_ms: p50, p90, p99, max, mean
 
 
 def _code(r) -> str:
@@ -163,8 +155,8 @@ def build(*, settings: dict, results, load_end: float, t_start: float, messages,
         "by_transport": {tr: {"requests": sum(r.transport == tr for r in load),
                               "errors": sum(r.transport == tr for r in failed)}
                          for tr in sorted({r.transport for r in load})},
-        "latency_ms": _pct([r.ms for r in ok]),
-        "error_latency_ms": _pct([r.ms for r in failed]),
+        "latency_ms": percentiles([r.ms for r in ok], **LATENCY),
+        "error_latency_ms": percentiles([r.ms for r in failed], **LATENCY),
         "throughput_rps": round(len(ok) / duration, 2),
         "misrouted": cross["misrouted"], "crosstalk": cross,
         "rss_mb": {p.name: {"start": p.rss_start, "end": p.rss_end, "peak": p.rss_peak,

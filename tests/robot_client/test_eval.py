@@ -19,7 +19,7 @@ from robot_client.cli import app
 from robot_client.control.loop import LoopConfig
 from robot_client.eval.progress import EvalProgress
 from robot_client.eval.run import EvalConfig, run_suite
-from robot_client.eval.stats import percentiles, wilson
+from robot_client.eval.stats import wilson
 from robot_client.eval.suites import OOD_SWITCHES, suite_cases
 from robot_client.seeds import RECORD_SEED_BASE, eval_seeds
 from robot_client.tasks import all_tasks
@@ -62,12 +62,6 @@ def test_wilson_edges_and_errors():
     assert wilson(0, 7)[0] == 0.0 and wilson(7, 7)[1] == 1.0
     with pytest.raises(ValueError, match="successes"):
         wilson(3, 2)
-
-
-def test_percentiles():
-    xs = [float(v) for v in range(1, 11)]
-    assert percentiles(xs) == {"p50": 5.5, "p90": pytest.approx(9.1)}
-    assert percentiles([]) == {"p50": None, "p90": None}
 
 
 def test_suites_hold_the_registry_families():

@@ -30,12 +30,14 @@ def test_bench_json_shape():
     out = json.loads(r.output.strip().splitlines()[-1])
     (res,) = out["dtypes"]
     assert res["preset"] == "debug" and res["dtype"] == "fp32"
-    assert set(res["stages"]) == {"grounding", "encode", "svp", "idm", "total"}
-    assert {"p50_ms", "p90_ms"} == set(res["stages"]["total"])
+    assert set(res["stages"]) == {"grounding", "encode", "plan", "idm", "total"}
+    assert {"p50", "p90"} == set(res["stages"]["total"])
     assert res["svp_one_step_speedup"] > 0 and res["peak_rss_mb"] > 0
     side = out["runtimes"]
     assert side["baseline"] == "eager" and set(side["runtimes"]) == {"eager", "default"}
     assert side["runtimes"]["eager"]["speedup"] == 1.0
+    assert set(side["runtimes"]["eager"]["stages"]) == set(res["stages"])
+    assert {"p50", "p90"} == set(side["runtimes"]["eager"]["stages"]["total"])
     # the same weights and seeds: the runtimes differ in speed, not in actions
     assert side["runtimes"]["default"]["max_abs_action_diff"] < 1e-4
 

@@ -24,7 +24,7 @@ def test_infer_returns_a_valid_chunk_with_timings(policy):
     chunk.validate_for("aloha")
     assert chunk.actions.shape == (52, 14) and chunk.sparse_actions.shape == (2, 14)
     assert chunk.execute_n == 30 and abs(chunk.dt - 1 / 30) < 1e-9
-    assert {"grounding", "encode", "svp", "idm", "total"} <= set(chunk.timing_ms)
+    assert {"grounding", "encode", "plan", "idm", "total"} <= set(chunk.timing_ms)
     assert np.isfinite(chunk.actions).all()
     frames = chunk.future_frames
     assert set(frames) == {"top", "left_wrist", "right_wrist"} and len(frames["top"]) == 6

@@ -21,13 +21,22 @@ from typing import Any, Optional
 
 import numpy as np
 
-from geact_proto import PIPELINE, Stage, get_embodiment
+from geact_proto import (
+    DENSE_KEYFRAME_OFFSETS,
+    IMAGE_SIZE,
+    PIPELINE,
+    SPARSE_ACTIONS,
+    Stage,
+    get_embodiment,
+    percentiles,
+)
 
 # Display order of the timing rows; `total` last. Parse is the gateway's body decode.
 TIMING_STAGES = ("parse", *(s.value for s in PIPELINE), Stage.DECODE.value)
-FUTURE_LABELS = ("+13", "+26", "+39", "+52", "intent 1", "intent 2")  # eq. 6: 4 dense + 2 sparse frames
+# eq. 6: the 4 dense keyframes ("+13" .. "+52") and the 2 sparse ones ("intent 1", "intent 2")
+FUTURE_LABELS = (*(f"+{o}" for o in DENSE_KEYFRAME_OFFSETS), *(f"intent {k}" for k in range(1, SPARSE_ACTIONS + 1)))
 VIEW_JPEG = dict(quality=82)
-THUMB_SIZE = (192, 128)  # W x H of a predicted-frame thumbnail (half the 384 x 256 view)
+THUMB_SIZE = (IMAGE_SIZE[1] // 2, IMAGE_SIZE[0] // 2)  # W x H of a predicted-frame thumbnail: half a view
 
 
 @dataclass
@@ -219,8 +228,7 @@ class ConsoleStore:
         for key in (*TIMING_STAGES, "total"):
             xs = [r[key] for r in rows if key in r]
             if xs:
-                p50, p90 = np.percentile(np.asarray(xs), [50, 90])
-                out[key] = {"p50": round(float(p50), 2), "p90": round(float(p90), 2), "n": len(xs)}
+                out[key] = {**percentiles(xs), "n": len(xs)}
         return {"n": len(rows), "window_s": self.window_s, "stages": out}
 
     def snapshot(self, workers: Optional[dict] = None) -> dict:
