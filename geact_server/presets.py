@@ -11,7 +11,7 @@ from typing import Optional
 
 from geact_proto import EMBODIMENTS, MAX_ACTION_DIM
 
-from geact_server.models.coae import COAE_PRESETS, CoAEConfig
+from geact_server.models.coae_config import COAE_PRESETS, CoAEConfig
 from geact_server.models.idm import IDMConfig
 from geact_server.models.svp import SVPConfig
 from geact_server.models.vlm_configs import VLM_PRESETS, VLMConfig
@@ -93,7 +93,7 @@ PRESETS.register("small", _build(
     "small", VLM_PRESETS.get("small"), COAE_PRESETS.get("small"),
     svp=dict(width=96, heads=2, shared_blocks=3, head_blocks=1, gate_hidden=64, freq_dim=64, null_text_tokens=4),
     idm=dict(width=128, heads=4, blocks=4, freq_dim=64)))
-# `geact recipe sim`: small's planner and IDM widths on the cheap space-to-depth CoAE (models/coae.py),
+# `geact recipe sim`: small's planner and IDM widths on the cheap space-to-depth CoAE (models/coae_config.py),
 # 64 latent channels; sized so the whole recipe trains on a 2-core CPU (docs/training.md).
 # Its chunks are delta-joints (arm offsets from the start state): the absolute-target IDM missed the
 # first action of a chunk by 0.065 rad on held-out demonstrations (recipes/proxies.py).

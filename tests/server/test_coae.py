@@ -3,20 +3,17 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from diffusers import AutoencoderDC
 
-from geact_server.models.coae import (
-    COAE_PRESETS,
-    CoAE,
-    CoAEConfig,
-    ShapeError,
-    TeacherSpec,
-    pool_teacher_to_grid,
-)
+from geact_server.models.coae import CoAE, ShapeError, pool_teacher_to_grid
+from geact_server.models.coae_config import COAE_PRESETS, CoAEConfig, TeacherSpec
 from geact_server.models.coae_transfer import LATENT_DEPENDENT_KEYS, expand_latent_channels, load_dcae
 from geact_server.registry import UnknownNameError
 from geact_server.validation import ConfigError
@@ -97,6 +94,13 @@ def test_config_json_round_trip():
     assert again == cfg and again.teachers[0] == TeacherSpec("siglip2", 2048, 96, (8, 12))
 
 
+def test_config_module_imports_neither_torch_nor_diffusers():
+    code = ("import sys, geact_server.models.coae_config as c; c.COAE_PRESETS.get('paper'); "
+            "print(sorted(m for m in ('torch', 'diffusers') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", (out.stdout, out.stderr)
+
+
 @pytest.mark.parametrize(
     "field, value",
     [
@@ -162,6 +166,22 @@ def test_latent_stats_standardize_and_travel_in_checkpoints(tmp_path):
         model.set_latent_stats(mean, torch.zeros(16))
     with pytest.raises(ShapeError, match=r"mean expected shape \[16\]"):
         model.set_latent_stats(torch.zeros(15), std)
+
+
+def test_standalone_save_and_policy_checkpoint_share_one_weight_layout(tmp_path):
+    """CoAE.save's coae.safetensors and a policy checkpoint's (geact_server.checkpoint) hold the same
+    tensors under the same names (the CoAE state dict: ae.*, latent stats, align_heads.*); they differ
+    only around it (config file, safetensors metadata, optional half-precision parameters)."""
+    from safetensors.torch import load_file
+
+    shipped = Path(__file__).resolve().parents[2] / "checkpoints" / "sim"
+    cfg = CoAEConfig.from_dict(json.loads((shipped / "config.json").read_text())["coae"])
+    mine = load_file(str(CoAE(cfg).save(tmp_path / "coae") / "coae.safetensors"))
+    theirs = load_file(str(shipped / "coae.safetensors"))
+    assert {k: v.shape for k, v in mine.items()} == {k: v.shape for k, v in theirs.items()}
+    with torch.device("meta"):
+        model = CoAE(cfg)
+    model.load_state_dict(theirs, strict=True, assign=True)
 
 
 def test_bad_shapes_name_the_argument():

@@ -12,7 +12,8 @@ import pytest
 import torch
 from diffusers import AutoencoderDC
 
-from geact_server.models.coae import COAE_PRESETS, PAPER_TEACHERS, CoAE, CoAEConfig, TeacherSpec
+from geact_server.models.coae import CoAE
+from geact_server.models.coae_config import COAE_PRESETS, PAPER_TEACHERS, CoAEConfig, TeacherSpec
 from geact_server.models.coae_transfer import LATENT_DEPENDENT_KEYS, expand_latent_channels, new_latent_channels_mask
 from geact_server.models.teachers import (
     FrozenTeacher,
