@@ -159,7 +159,9 @@ def build(*, settings: dict, results, load_end: float, t_start: float, messages,
         "error_latency_ms": percentiles([r.ms for r in failed], **LATENCY),
         "throughput_rps": round(len(ok) / duration, 2),
         "misrouted": cross["misrouted"], "crosstalk": cross,
-        "rss_mb": {p.name: {"start": p.rss_start, "end": p.rss_end, "peak": p.rss_peak,
+        "rss_mb": {p.name: {"start": p.rss_start, "warm": p.rss_warm, "end": p.rss_end, "peak": p.rss_peak,
+                            "growth_after_warmup_pct": (round(100.0 * (p.rss_end / p.rss_warm - 1.0), 1)
+                                                        if p.rss_warm and p.rss_end else None),
                             "private_start": p.private_start, "private_end": p.private_end} for p in procs},
         "kills": len(kills), "chaos": [_relative(row, t_start) for row in rows],
     }
@@ -198,8 +200,8 @@ def render(report: dict) -> str:
         lines.append(f"kill {k['victim']} at {k['at_s']} s ({k['survivors']} survivor(s)): back at "
                      f"{k['token_back_s']} s as {k['replacement']}; {k['failed']} failed {k['failed_stages'] or ''} "
                      f"max {k['max_failed_ms']} ms, last failure {k['recovery_s']} s after the token")
-    lines.append("rss MB (start -> end): " + ", ".join(f"{n} {v['start']}->{v['end']}" for n, v in
-                                                       report["rss_mb"].items()))
+    lines.append("rss MB (start -> after warm-up -> end): " + ", ".join(
+        f"{n} {v['start']}->{v.get('warm')}->{v['end']}" for n, v in report["rss_mb"].items()))
     if "shutdown" in report:
         s = report["shutdown"]
         lines.append(f"SIGTERM: geact serve exited {s['launcher_rc']} in {s['launcher_exit_s']} s; children "

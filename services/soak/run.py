@@ -17,6 +17,7 @@ from services.soak.observations import pools
 from services.soak.robots import Fleet
 from services.soak.stack import Stack, StackSettings
 
+WARMUP_S = 120.0  # memory growth counts from here (or from 20% into a shorter load phase)
 GRACE_S = 5.0  # geact serve's grace period per child (services.launcher.ServeSettings.grace_s)
 AFTER_SIGTERM_S = 1.0  # robots keep asking this long after geact serve has exited
 
@@ -70,8 +71,12 @@ def run_soak(s: SoakSettings, progress: Optional[Progress] = None) -> dict:
         fleet.start()
         if s.chaos is not None:
             chaos = Chaos(stack, s.chaos, until=t_end).start()
+        warm_at, warmed = t_start + min(WARMUP_S, 0.2 * (t_end - t_start)), False
         while True:
             now = time.monotonic()
+            if not warmed and now >= warm_at:
+                stack.sample_rss(warm=True)
+                warmed = True
             n, bad = fleet.count()
             note("soak", min(1.0, (now - t_start) / (t_end - t_start)),
                  {"requests": n, "errors": bad, "kills": len(chaos.kills) if chaos else 0})

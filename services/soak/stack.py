@@ -102,6 +102,7 @@ class Proc:
     args: list[str]
     popen: Optional[subprocess.Popen] = None  # set for the launcher and for replacements
     rss_start: Optional[float] = None
+    rss_warm: Optional[float] = None
     rss_end: Optional[float] = None
     rss_peak: Optional[float] = None
     private_start: Optional[float] = None
@@ -110,13 +111,17 @@ class Proc:
     worker_id: Optional[str] = None  # a replacement's, from that line
     killed_at: Optional[float] = None
 
-    def sample_rss(self) -> None:
+    def sample_rss(self, warm: bool = False) -> None:
+        """`warm`: also the reading after warm-up, the base of the growth figure (the first
+        minutes fill allocator arenas, caches and queues; growth after that is what leaks)."""
         got = rss_mb(self.pid)
         if got is None:
             return
         v, private = got
         if self.rss_start is None:
             self.rss_start, self.private_start = v, private
+        if warm and self.rss_warm is None:
+            self.rss_warm = v
         self.rss_peak = v if self.rss_peak is None else max(self.rss_peak, v)
         self.rss_end, self.private_end = v, private
 
@@ -231,16 +236,16 @@ class Stack:
                 log.write(line)
                 log.flush()
 
-    def sample_rss(self, final: bool = False) -> None:
+    def sample_rss(self, final: bool = False, warm: bool = False) -> None:
         """Every live process's memory; `final`: the last reading (the shutdown that follows
-        would only show processes tearing down)."""
+        would only show processes tearing down); `warm`: the reading after warm-up."""
         with self._lock:
             if self.rss_frozen:
                 return
             for p in self.procs:
                 # A replacement's start is read once it serves, not while it still imports torch.
                 if p.killed_at is None and (p.popen is None or p.ready_at is not None):
-                    p.sample_rss()
+                    p.sample_rss(warm=warm)
             self.rss_frozen = final
 
     # -- shutdown ----------------------------------------------------------------------------
