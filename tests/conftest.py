@@ -9,6 +9,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest  # noqa: E402
 
+# Shared fixtures live in tests/fixtures/ (pytest reads pytest_plugins only in this rootdir conftest);
+# the other conftest files hold hooks and markers only. Plain helpers there are imported directly.
+pytest_plugins = [
+    "tests.fixtures.messages",  # embodiment (every registered one)
+    "tests.fixtures.policies",  # debug_policy (session)
+    "tests.fixtures.standin",  # standin, dead_url
+]
+
 
 def pytest_configure(config):
     try:

@@ -20,7 +20,7 @@ from geact_proto import (
     get_embodiment,
 )
 
-from tests.proto.conftest import image
+from tests.fixtures.messages import image
 
 
 def chunk_kwargs(dof: int = 14, **overrides: Any) -> dict[str, Any]:

@@ -20,7 +20,7 @@ from geact_proto import CodecError, PayloadTooLarge, packb, unpackb
 from geact_proto.codec import MAX_DEPTH, check_depth, decode_array
 from geact_proto.schemas._base import _equal
 
-from tests.strategies import HOSTILE, arrays, assert_names_field, hostile_msgpack, nested, values
+from tests.fixtures.strategies import HOSTILE, arrays, assert_names_field, hostile_msgpack, nested, values
 
 DOC = {"name": "x", "state": np.arange(4, dtype=np.float32), "images": {"top": np.zeros((2, 3, 3), np.uint8)},
        "seed": 3, "tags": ["a", 1.5, None], "flag": True}

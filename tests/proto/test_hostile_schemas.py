@@ -1,6 +1,6 @@
 """Generated hostile input for every wire schema: a broken document (or its msgpack bytes) either
 builds a model that round-trips, or raises a ValidationFailure naming the field; never another
-exception. >= 1,000 cases per schema (tests/strategies.py: HOSTILE).
+exception. >= 1,000 cases per schema (tests/fixtures/strategies.py: HOSTILE).
 
 Found here and fixed: `WireError.from_wire` with a non-string key raised TypeError ("keywords
 must be strings") instead of naming the field; `IdmRequest` took NaN latents, which the IDM turned
@@ -36,7 +36,7 @@ from geact_proto import (
     unpackb,
 )
 
-from tests.strategies import HOSTILE, assert_names_field, hostile_msgpack, mutated
+from tests.fixtures.strategies import HOSTILE, assert_names_field, hostile_msgpack, mutated
 
 Z = np.zeros
 LAT, FUT = Z((3, 1, 4, 2), np.float32), Z((3, 6, 4, 2), np.float32)

@@ -9,7 +9,7 @@ import pytest
 
 from geact_proto import MAX_INSTRUCTION_CHARS, ErrorCode, Observation, ValidationFailure, get_embodiment
 
-from tests.proto.conftest import image, observation_kwargs
+from tests.fixtures.messages import image, observation_kwargs
 
 
 def failure(base: str = "aloha", /, **overrides: Any) -> ValidationFailure:

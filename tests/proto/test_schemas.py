@@ -32,7 +32,7 @@ from geact_proto import (
     get_embodiment,
 )
 
-from tests.proto.conftest import image, observation_kwargs
+from tests.fixtures.messages import image, observation_kwargs
 
 N, C, L1, S, D = 24, 8, 5, 7, 16
 rng = np.random.default_rng(0)

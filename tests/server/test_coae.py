@@ -181,9 +181,9 @@ def test_bad_shapes_name_the_argument():
 
 def _tiny_dcae(latent: int, seed: int = 0) -> AutoencoderDC:
     """The `small` layout with `latent` channels and random weights (norm affine/BN stats randomized too)."""
-    from tests.server.test_fidelity import _dcae
+    from tests.fixtures.models import random_dcae
 
-    return _dcae(COAE_PRESETS.get("small"), latent, seed)
+    return random_dcae(COAE_PRESETS.get("small"), latent, seed)
 
 
 def test_copy_transfer_is_exactly_function_preserving():

@@ -1,14 +1,13 @@
 """geact_server.data: eq. 6 sample construction, clip-end handling, standardization stats,
 stage filtering, dataset errors before training, resumable sampler, latent-cache invalidation."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from geact_proto import get_embodiment
-from geact_proto.dataset import DatasetError, Episode, LeRobotWriter, Segment
+from geact_proto.dataset import DatasetError, Segment
 
 from geact_server.data import (
     LatentCache,
@@ -25,27 +24,12 @@ from geact_server.data.dataset import resize_frames
 from geact_server.data.stats import ACTION_STD_FLOOR, CONSTANT_ACTION_STD, STATE_STD_FLOOR
 from geact_server.presets import get_preset
 from geact_server.schedule import ScheduleConfig
+from tests.fixtures.datasets import make_dataset
 
 SPEC = get_embodiment("aloha")
 SCHED = ScheduleConfig()
 
 
-def make_dataset(root: Path, episodes: int = 2, length: int = 80, size=(64, 96), lang: bool = True,
-                 actions: bool = True, seed: int = 0, views=SPEC.views) -> Path:
-    """Tiny lossless aloha dataset; two instruction segments per episode; cameras named `views`."""
-    rng = np.random.default_rng(seed)
-    with LeRobotWriter(root, fps=30, views=views, image_size=size, robot_type="aloha", lossless=True) as w:
-        for _ in range(episodes):
-            base = rng.integers(0, 200, (1, *size, 3))
-            frames = {v: np.clip(base + np.arange(length)[:, None, None, None] * (i + 1) // 2, 0, 255).astype(np.uint8)
-                      for i, v in enumerate(views)}
-            t = np.linspace(0, 1, length, dtype=np.float32)[:, None]
-            state = (np.sin(6 * t + np.arange(14)) + 0.1 * rng.normal(size=(length, 14))).astype(np.float32)
-            state[:, 13] = 0.5  # a constant joint: its std must become 1
-            segs = [Segment(0, length // 2, "pick the cube"), Segment(length // 2, length, "place it")] if lang else []
-            w.add_episode(Episode(frames=frames, state=state if actions else None,
-                                  action=(state + 0.05) if actions else None, segments=segs))
-    return root
 
 
 @pytest.fixture(scope="module")

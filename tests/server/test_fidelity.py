@@ -10,9 +10,8 @@ import json
 
 import pytest
 import torch
-from diffusers import AutoencoderDC
 
-from geact_server.models.coae import COAE_PRESETS, PAPER_TEACHERS, CoAE, CoAEConfig, TeacherSpec
+from geact_server.models.coae import COAE_PRESETS, PAPER_TEACHERS, CoAE, TeacherSpec
 from geact_server.models.coae_transfer import LATENT_DEPENDENT_KEYS, expand_latent_channels, new_latent_channels_mask
 from geact_server.models.teachers import (
     FrozenTeacher,
@@ -29,8 +28,8 @@ from geact_server.objectives.kaso import KasoConfig, kaso_step, score_candidates
 from geact_server.sampling import one_step
 from geact_server.training import TrainConfig, Trainer
 from geact_server.training.optim import GRAD_CLIP, lr_at
-from tests.server.test_data import make_dataset
-from tests.server.test_kaso import _batch, _models
+from tests.fixtures.datasets import make_dataset
+from tests.fixtures.models import kaso_batch, kaso_models, random_dcae
 
 H, W = 256, 384
 DEBUG = COAE_PRESETS.get("debug")  # 7 stages, C_last 64, 16 latents
@@ -40,27 +39,11 @@ def _images(b: int, seed: int = 0) -> torch.Tensor:
     return torch.rand(b, 3, H, W, generator=torch.Generator().manual_seed(seed)) * 2 - 1
 
 
-def _dcae(cfg: CoAEConfig, latent: int, seed: int = 0) -> AutoencoderDC:
-    """A random DC-AE of `cfg`'s layout at `latent` channels (norm affine and BN statistics randomized)."""
-    src_cfg = CoAEConfig.from_dict({**cfg.to_dict(), "latent_channels": latent})
-    torch.manual_seed(seed)
-    ae = AutoencoderDC(**src_cfg.diffusers_kwargs())
-    with torch.no_grad():
-        for name, p in ae.named_parameters():
-            if "norm" in name:
-                p.add_(0.1 * torch.randn_like(p))
-        for mod in ae.modules():
-            if isinstance(mod, torch.nn.BatchNorm2d):
-                mod.running_mean.normal_(0, 0.1)
-                mod.running_var.uniform_(0.5, 1.5)
-    return ae.eval()
-
-
 # ----------------------------------------------------------------------------- 1. DC-AE -> CoAE (Sec. 3.1)
 
 
 def test_random_transfer_copies_compatible_weights_and_draws_new_channels(tmp_path):
-    src = _dcae(DEBUG, 4)                            # C_last 64: shortcut group 16 -> 4, like 2048: 128 -> 512
+    src = random_dcae(DEBUG, 4)                            # C_last 64: shortcut group 16 -> 4, like 2048: 128 -> 512
     src.save_pretrained(tmp_path / "dcae")           # the tiny pair: this folder + the 4x wider debug config
     coae = CoAE.from_dcae(tmp_path / "dcae", DEBUG, generator=torch.Generator().manual_seed(0)).eval()
     k, s, d = 4, src.state_dict(), coae.ae.state_dict()
@@ -105,7 +88,7 @@ def test_random_transfer_copies_compatible_weights_and_draws_new_channels(tmp_pa
 
 
 def test_copy_transfer_stays_available_and_modes_are_checked():
-    src = _dcae(DEBUG, 4)
+    src = random_dcae(DEBUG, 4)
     dst = expand_latent_channels(src, 16, init="copy").eval()
     x = _images(1)
     with torch.no_grad():
@@ -240,7 +223,7 @@ def test_a_teacher_that_cannot_be_aligned_fails_clearly():
 
 def test_coae_training_starts_from_dcae_with_the_vlm_teacher(tmp_path, capsys):
     ds = make_dataset(tmp_path / "ds", episodes=1, length=58)
-    src = _dcae(DEBUG, 4)
+    src = random_dcae(DEBUG, 4)
     src.save_pretrained(tmp_path / "dcae")
     cfg = TrainConfig(stage="coae", data=[str(ds)], out=str(tmp_path / "run"), preset="debug", steps=2, batch=1,
                       lr=5e-4, log_every=1, progress=False, latent_stats_samples=2, init_dcae=str(tmp_path / "dcae"),
@@ -312,9 +295,9 @@ def test_every_arm_clips_the_mean_of_its_micro_steps(variant, monkeypatch):
         return original(self, *args, **kwargs)
 
     monkeypatch.setattr(torch.Tensor, "backward", spy)
-    svp, idm = _models()
+    svp, idm = kaso_models()
     cfg = KasoConfig(variant=variant)
-    res = kaso_step(svp, idm, _batch(), cfg, generator=torch.Generator().manual_seed(0))
+    res = kaso_step(svp, idm, kaso_batch(), cfg, generator=torch.Generator().manual_seed(0))
     n = 1 if variant == "e2e" else 3
     assert cfg.micro_steps == n and len(calls) == n
     terms = [("e2e", cfg.lambda_e2e)] if n == 1 else [("svp", cfg.lambda_svp), ("idm", cfg.lambda_idm),
@@ -327,12 +310,12 @@ def test_every_arm_clips_the_mean_of_its_micro_steps(variant, monkeypatch):
 def test_e2e_gradient_is_its_loss_gradient_not_a_third():
     """Replays kaso_step's e2e draws by hand: the accumulated gradient is the full gradient of
     lambda_E2E * L_E2E, so clip_grad_norm_(.., 1.0) clips it at 1.0, not at 3.0."""
-    b, cfg = _batch(), KasoConfig(variant="e2e")
-    svp, idm = _models()
+    b, cfg = kaso_batch(), KasoConfig(variant="e2e")
+    svp, idm = kaso_models()
     kaso_step(svp, idm, b, cfg, generator=torch.Generator().manual_seed(0))
     got = [p.grad.clone() for p in list(svp.parameters()) + list(idm.parameters()) if p.grad is not None]
 
-    svp, idm = _models()
+    svp, idm = kaso_models()
     g = torch.Generator().manual_seed(0)
     ctx, cmask = svp.context(b.vlm_states, b.vlm_mask)
     noises, _, energies = score_candidates(svp, idm, b, ctx.detach(), cmask, cfg, g)

@@ -3,38 +3,14 @@
 import pytest
 import torch
 
-from geact_server.models.idm import IDM, IDMConfig
-from geact_server.models.svp import SVP, SVPConfig
-from geact_server.objectives.kaso import KasoBatch, KasoConfig, kaso_step, score_candidates
+from geact_server.objectives.kaso import KasoConfig, kaso_step, score_candidates
 from geact_server.validation import ConfigError
-
-SVP_CFG = SVPConfig(latent_channels=8, width=32, heads=2, shared_blocks=1, head_blocks=1, vlm_states=3,
-                    vlm_dim=16, gate_hidden=16, freq_dim=16, null_text_tokens=2, latent_grid=(2, 3))
-IDM_CFG = IDMConfig(latent_channels=8, width=32, heads=2, blocks=1, freq_dim=16, tokens_per_frame=6)
-
-
-def _models(seed=0):
-    torch.manual_seed(seed)
-    svp, idm = SVP(SVP_CFG), IDM(IDM_CFG)
-    with torch.no_grad():  # leave the zero-init regime so candidates and energies differ
-        for p in list(svp.parameters()) + list(idm.parameters()):
-            p.add_(torch.randn_like(p) * 0.05)
-    return svp, idm
-
-
-def _batch(b=2, seed=1):
-    g = torch.Generator().manual_seed(seed)
-    r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
-    dm = torch.zeros(b, 32, dtype=torch.bool)
-    dm[:, :14] = True
-    return KasoBatch(current=r(b, 3, 1, 6, 8), future=r(b, 3, 6, 6, 8), vlm_states=r(b, 3, 5, 16),
-                     vlm_mask=torch.ones(b, 5, dtype=torch.bool), state=r(b, 32), actions=r(b, 54, 32) * dm[:, None],
-                     dim_mask=dm, embodiment=torch.zeros(b, dtype=torch.long))
+from tests.fixtures.models import kaso_batch, kaso_models
 
 
 def test_selection_picks_lowest_energy_and_replays_exactly():
-    svp, idm = _models()
-    res = kaso_step(svp, idm, _batch(), KasoConfig(), generator=torch.Generator().manual_seed(0))
+    svp, idm = kaso_models()
+    res = kaso_step(svp, idm, kaso_batch(), KasoConfig(), generator=torch.Generator().manual_seed(0))
     assert res.replay_exact
     assert res.energies.shape == (2, 4) and res.selected.shape == (2, 1)
     assert torch.equal(res.selected[:, 0], res.energies.argmin(1))
@@ -46,24 +22,24 @@ def test_selection_picks_lowest_energy_and_replays_exactly():
 def test_e2e_pt_equals_kaso_with_k_equal_n():
     grads = []
     for cfg in (KasoConfig(variant="e2e-pt"), KasoConfig(variant="kaso", select=4)):
-        svp, idm = _models()
-        res = kaso_step(svp, idm, _batch(), cfg, generator=torch.Generator().manual_seed(0))
+        svp, idm = kaso_models()
+        res = kaso_step(svp, idm, kaso_batch(), cfg, generator=torch.Generator().manual_seed(0))
         grads.append((res.losses, [p.grad.clone() for p in svp.parameters() if p.grad is not None]))
     assert grads[0][0] == grads[1][0]
     assert all(torch.equal(a, b) for a, b in zip(grads[0][1], grads[1][1]))
 
 
 def test_e2e_has_only_the_generated_future_loss():
-    svp, idm = _models()
-    res = kaso_step(svp, idm, _batch(), KasoConfig(variant="e2e"), generator=torch.Generator().manual_seed(0))
+    svp, idm = kaso_models()
+    res = kaso_step(svp, idm, kaso_batch(), KasoConfig(variant="e2e"), generator=torch.Generator().manual_seed(0))
     assert "svp" not in res.losses and "idm" not in res.losses and "e2e" in res.losses
     assert svp.v_out.proj.weight.grad is None  # the v head only learns from L_SVP
 
 
 def test_probe_is_shared_and_energy_zero_for_the_recorded_future():
     """A candidate equal to the recorded future has exactly zero energy (same probe noise)."""
-    svp, idm = _models()
-    b = _batch()
+    svp, idm = kaso_models()
+    b = kaso_batch()
     ctx, cmask = svp.context(b.vlm_states, b.vlm_mask)
     _, futures, _ = score_candidates(svp, idm, b, ctx, cmask, KasoConfig(), torch.Generator().manual_seed(0))
     b.future = futures[2].clone()

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from geact_server.training import TrainConfig, Trainer
 from geact_server.training.cli import register
-from tests.server.test_data import make_dataset
+from tests.fixtures.datasets import make_dataset
 
 STEPS = 24
 

@@ -2,7 +2,6 @@
 (svp: the MeanFlow JVP pass runs on the unwrapped SVP inside the DDP-wrapped loss module; idm)."""
 
 import os
-import socket
 import tempfile
 from pathlib import Path
 
@@ -12,19 +11,14 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 from safetensors.torch import load_file, save_file
 
-from tests.server.test_data import make_dataset
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from services.launcher import free_port
+from tests.fixtures.datasets import make_dataset
 
 
 def _run_two_ranks(target, *args) -> None:
     """Spawn ranks 0 and 1 of a gloo group running target(rank, 2, port, *args); bounded in time."""
     ctx = mp.get_context("spawn")
-    port = _free_port()
+    port = free_port()
     procs = [ctx.Process(target=target, args=(r, 2, port, *args)) for r in range(2)]
     for p in procs:
         p.start()

@@ -16,8 +16,10 @@ from geact_proto import ActionChunk, Observation
 from services.gateway import GatewaySettings, create_app
 from services.gateway.console.routes import COOKIE, cookie_value
 from services.gateway.console.store import ConsoleStore, waterfall
+from services.launcher import free_port
 from services.zconfig import ZenohSettings
-from tests.services.helpers import VIEWS, endpoint, frame, free_port
+from tests.fixtures.bodies import VIEWS, frame
+from tests.fixtures.network import endpoint
 
 TOKEN = "console-test-token"
 TIMING = {"grounding": 10.0, "grounding.queue": 1.0, "grounding.hop": 0.5, "encode": 20.0, "encode.queue": 0.0,

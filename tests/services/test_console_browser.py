@@ -22,7 +22,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.services.helpers import endpoint, free_port, kill_group, wait_for
+from services.launcher import free_port
+from tests.fixtures.network import endpoint, kill_group, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 TOKEN = "browser-test-token"

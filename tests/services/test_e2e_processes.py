@@ -18,8 +18,10 @@ import zenoh
 
 from geact_proto import ActionChunk, Observation, action_key, observation_key, packb
 
+from services.launcher import free_port
 from services.zconfig import ZenohSettings, open_session
-from tests.services.helpers import endpoint, frame, free_port, json_body, kill_group, msgpack_doc, wait_for
+from tests.fixtures.bodies import frame, json_body, msgpack_doc
+from tests.fixtures.network import endpoint, kill_group, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 STAGE_TIMEOUT = 3.0

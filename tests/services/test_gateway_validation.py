@@ -16,8 +16,10 @@ from fastapi.testclient import TestClient
 from geact_proto import packb
 
 from services.gateway import GatewaySettings, create_app
+from services.launcher import free_port
 from services.zconfig import ZenohSettings
-from tests.services.helpers import b64, encoded, endpoint, frame, free_port, json_body, msgpack_doc
+from tests.fixtures.bodies import b64, encoded, frame, json_body, msgpack_doc
+from tests.fixtures.network import endpoint
 
 MSGPACK = {"content-type": "application/msgpack"}
 

@@ -1,4 +1,4 @@
-"""Generated hostile input for the HTTP API, in process (tests/services/stub_hops.py): cases from the
+"""Generated hostile input for the HTTP API, in process (tests/fixtures/gateway.py): cases from the
 app's own OpenAPI (schemathesis), and >= 1,000 broken JSON and msgpack /act bodies each. Every
 reply is < 500, every 4xx carries the envelope naming the field, every 200 is a valid chunk.
 
@@ -24,10 +24,10 @@ from schemathesis import GenerationMode
 from geact_proto import MAX_INSTRUCTION_CHARS, ActionChunk, error_from_envelope, packb, unpackb
 
 from services.gateway import create_app
-from tests.services.helpers import VIEWS
-from tests.services.hostile_bodies import JSON_ONLY, VALID_MSGPACK, as_json, hostile_images, msgpack_bodies, valid_png
-from tests.services.stub_hops import error_of, settings, stub_gateway
-from tests.strategies import (
+from tests.fixtures.bodies import VIEWS
+from tests.fixtures.gateway import error_of, settings, stub_gateway
+from tests.fixtures.hostile import JSON_ONLY, VALID_MSGPACK, as_json, hostile_images, msgpack_bodies, valid_png
+from tests.fixtures.strategies import (
     HOSTILE,
     SPECIAL_FLOATS,
     SPECIAL_INTS,

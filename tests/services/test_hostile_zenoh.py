@@ -46,11 +46,12 @@ from services.launcher import free_port
 from services.worker import Worker, WorkerSettings
 from services.zconfig import ZenohSettings, open_session
 from services.zrpc import health_key, query, replica_key
-from tests.services.fake_policy import FakePolicy
-from tests.services.helpers import VIEWS, endpoint, msgpack_doc, wait_for
-from tests.services.hostile_bodies import msgpack_bodies
-from tests.services.stub_hops import stub_gateway
-from tests.strategies import HOSTILE, assert_names_field, field_head, hostile_msgpack, mutated, outcome
+from tests.fixtures.bodies import VIEWS, msgpack_doc
+from tests.fixtures.fake_policy import FakePolicy
+from tests.fixtures.gateway import stub_gateway
+from tests.fixtures.hostile import msgpack_bodies
+from tests.fixtures.network import endpoint, wait_for
+from tests.fixtures.strategies import HOSTILE, assert_names_field, field_head, hostile_msgpack, mutated, outcome
 
 ROBOT = "fuzz-robot"
 REPLY_TIMEOUT_S = 30.0  # generous: 2 shared cores, other jobs

@@ -26,14 +26,11 @@ from geact_proto import (
 
 from services.batching import BatchSettings
 from services.gateway import GatewaySettings, StageTimeouts, create_app
+from services.launcher import free_port
 from services.worker import Worker, WorkerSettings
 from services.zconfig import ZenohSettings, open_session
-from tests.services.helpers import endpoint, frame, free_port, json_body, msgpack_doc, wait_for
-
-
-@pytest.fixture(scope="module")
-def policy(debug_policy):
-    return debug_policy
+from tests.fixtures.bodies import frame, json_body, msgpack_doc
+from tests.fixtures.network import endpoint, wait_for
 
 
 class Stack:
@@ -62,8 +59,8 @@ class Stack:
 
 
 @pytest.fixture(scope="module")
-def stack(policy):
-    s = Stack(policy)
+def stack(debug_policy):
+    s = Stack(debug_policy)
     try:
         with TestClient(create_app(s.gateway), raise_server_exceptions=False) as client:
             for kind in ("grounding", "svp", "idm"):

@@ -35,9 +35,11 @@ from services.batching import BatchSettings  # noqa: E402
 from services.gateway import GatewaySettings, StageTimeouts, create_app  # noqa: E402
 from services.gateway.openpi import OpenpiSettings  # noqa: E402
 from services.gateway.openpi_obs import resize_with_pad, to_view_image  # noqa: E402
+from services.launcher import free_port  # noqa: E402
 from services.worker import Worker, WorkerSettings  # noqa: E402
 from services.zconfig import ZenohSettings, open_session  # noqa: E402
-from tests.services.helpers import endpoint, frame, free_port, wait_for  # noqa: E402
+from tests.fixtures.bodies import frame  # noqa: E402
+from tests.fixtures.network import endpoint, wait_for  # noqa: E402
 
 # openpi-client 0.1.2 itself calls websockets' connect() outside a context manager.
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")

@@ -16,7 +16,7 @@ import uvicorn
 
 from services.gateway import create_app
 from services.launcher import free_port
-from tests.services.stub_hops import settings, stub_hops
+from tests.fixtures.gateway import settings, stub_hops
 
 BODY_TIMEOUT_S = 1.5
 
