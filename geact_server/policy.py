@@ -86,7 +86,7 @@ class Policy(nn.Module):
         if opts.compile and not self.runtime.compile:
             # Whole stage computations, not single blocks: one graph per stage removes most of the
             # per-op dispatch that dominates these small networks on CPU (measured in `geact bench`:
-            # the 5-step IDM loop went 2.2x faster compiled whole, 1.2x compiled per block).
+            # the 5-step IDM loop went 2.2x faster compiled whole, 1.4x compiled per block).
             # dynamic=True: a worker's batch size and the instruction's token count vary per call,
             # and a recompile mid-serving would stall a request by tens of seconds.
             self._compiled = {name: torch.compile(fn, dynamic=True) for name, fn in
