@@ -15,8 +15,7 @@ from typing import Optional
 import typer
 
 from geact_proto import WORKER_STAGES
-
-from services.zconfig import DEFAULT_ENDPOINT
+from geact_proto.zconfig import DEFAULT_ENDPOINT
 
 KINDS = list(WORKER_STAGES)
 
@@ -131,9 +130,10 @@ def worker(
     log_level: str = typer.Option("info"),
 ) -> None:
     """Serve one worker kind's stages over Zenoh until SIGTERM/SIGINT."""
+    from geact_proto.zconfig import ZenohSettings
+
     from services.batching import BatchSettings
     from services.worker import WorkerSettings, run_worker
-    from services.zconfig import ZenohSettings
 
     if kind not in KINDS:
         raise typer.BadParameter(f"expected one of {KINDS}, got {kind!r}", param_hint="KIND")
@@ -174,9 +174,10 @@ def gateway(
                                                            "(new ones get 503) before answering the rest with 503"),
 ) -> None:
     """Serve the HTTP API and Zenoh-native observations. Reads GEACT_API_TOKEN (bearer token)."""
+    from geact_proto.zconfig import ZenohSettings
+
     from services.gateway import GatewaySettings, StageTimeouts, create_app
     from services.gateway.app import serve_http
-    from services.zconfig import ZenohSettings
 
     _logging(log_level)
     settings = GatewaySettings(

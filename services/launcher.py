@@ -23,9 +23,9 @@ from pathlib import Path
 from typing import Optional
 
 from geact_proto import ACTION_KEY_TEMPLATE, OBSERVATION_KEY_TEMPLATE, WORKER_STAGES
+from geact_proto.zconfig import DEFAULT_ENDPOINT
 
 from services.pdeathsig import with_pdeathsig
-from services.zconfig import DEFAULT_ENDPOINT
 
 
 def free_port() -> int:

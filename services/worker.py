@@ -41,10 +41,10 @@ from geact_proto import (
     liveliness_key,
     stage_key,
 )
+from geact_proto.zconfig import ZenohSettings, open_session
 
 from services.batching import Batcher, BatchSettings, Pending
 from services.worker_metrics import WorkerMetrics
-from services.zconfig import ZenohSettings, open_session
 from services.zrpc import health_key, replica_key
 
 log = logging.getLogger("geact.worker")

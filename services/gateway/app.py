@@ -45,6 +45,7 @@ from geact_proto import (
     futures_key,
 )
 from geact_proto.schemas._arrays import describe
+from geact_proto.zconfig import open_session
 
 from services.gateway.admission import Admission
 from services.gateway.console import ConsoleStore, add_console_routes
@@ -57,7 +58,6 @@ from services.gateway.orchestrator import Orchestrator
 from services.gateway.replicas import ReplicaTracker
 from services.gateway.request import ActRequest, parse_body, wants_msgpack
 from services.gateway.settings import GatewaySettings
-from services.zconfig import open_session
 from services.zrpc import HEALTH_SELECTOR
 
 if TYPE_CHECKING:

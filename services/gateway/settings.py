@@ -7,8 +7,7 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 from geact_proto import DEFAULT_MAX_BYTES, Stage
-
-from services.zconfig import ZenohSettings
+from geact_proto.zconfig import ZenohSettings
 
 TOKEN_ENV = "GEACT_API_TOKEN"
 

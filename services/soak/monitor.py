@@ -55,7 +55,7 @@ class Monitor:
     def start(self) -> "Monitor":
         import zenoh
 
-        from services.zconfig import ZenohSettings, open_session
+        from geact_proto.zconfig import ZenohSettings, open_session
 
         self._session_cm = open_session(ZenohSettings(connect=(self.endpoint,)))
         session = self._session_cm.__enter__()

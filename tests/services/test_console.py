@@ -12,12 +12,12 @@ import pytest
 from fastapi.testclient import TestClient
 
 from geact_proto import ActionChunk, Observation
+from geact_proto.zconfig import ZenohSettings
 
 from services.gateway import GatewaySettings, create_app
 from services.gateway.console.routes import COOKIE, cookie_value
 from services.gateway.console.store import ConsoleStore, waterfall
 from services.launcher import free_port
-from services.zconfig import ZenohSettings
 from tests.fixtures.bodies import VIEWS, frame
 from tests.fixtures.network import endpoint
 

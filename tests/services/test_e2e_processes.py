@@ -17,9 +17,9 @@ import numpy as np
 import zenoh
 
 from geact_proto import ActionChunk, Observation, action_key, observation_key, packb
+from geact_proto.zconfig import ZenohSettings, open_session
 
 from services.launcher import free_port
-from services.zconfig import ZenohSettings, open_session
 from tests.fixtures.bodies import frame, json_body, msgpack_doc
 from tests.fixtures.network import endpoint, kill_group, wait_for
 

@@ -14,10 +14,10 @@ import pytest
 from fastapi.testclient import TestClient
 
 from geact_proto import packb
+from geact_proto.zconfig import ZenohSettings
 
 from services.gateway import GatewaySettings, create_app
 from services.launcher import free_port
-from services.zconfig import ZenohSettings
 from tests.fixtures.bodies import b64, encoded, frame, json_body, msgpack_doc
 from tests.fixtures.network import endpoint
 

@@ -40,11 +40,11 @@ from geact_proto import (
     packb,
     unpackb,
 )
+from geact_proto.zconfig import ZenohSettings, open_session
 
 from services.batching import BatchSettings
 from services.launcher import free_port
 from services.worker import Worker, WorkerSettings
-from services.zconfig import ZenohSettings, open_session
 from services.zrpc import health_key, query, replica_key
 from tests.fixtures.bodies import VIEWS, msgpack_doc
 from tests.fixtures.fake_policy import FakePolicy

@@ -23,12 +23,12 @@ from geact_proto import (
     packb,
     unpackb,
 )
+from geact_proto.zconfig import ZenohSettings, open_session
 
 from services.batching import BatchSettings
 from services.gateway import GatewaySettings, StageTimeouts, create_app
 from services.launcher import free_port
 from services.worker import Worker, WorkerSettings
-from services.zconfig import ZenohSettings, open_session
 from tests.fixtures.bodies import frame, json_body, msgpack_doc
 from tests.fixtures.network import endpoint, wait_for
 

@@ -30,6 +30,7 @@ from websockets.exceptions import InvalidStatus  # noqa: E402
 from websockets.sync.client import connect  # noqa: E402
 
 from geact_proto import ActionChunk, Observation  # noqa: E402
+from geact_proto.zconfig import ZenohSettings, open_session  # noqa: E402
 
 from services.batching import BatchSettings  # noqa: E402
 from services.gateway import GatewaySettings, StageTimeouts, create_app  # noqa: E402
@@ -37,7 +38,6 @@ from services.gateway.openpi import OpenpiSettings  # noqa: E402
 from services.gateway.openpi_obs import resize_with_pad, to_view_image  # noqa: E402
 from services.launcher import free_port  # noqa: E402
 from services.worker import Worker, WorkerSettings  # noqa: E402
-from services.zconfig import ZenohSettings, open_session  # noqa: E402
 from tests.fixtures.bodies import frame  # noqa: E402
 from tests.fixtures.network import endpoint, wait_for  # noqa: E402
 

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from geact_proto import StageTimeout, StageUnavailable, ValidationFailure
+from geact_proto.zconfig import ZenohSettings, build_config, config_dict, open_session
 
 from services.batching import Batcher, BatchSettings, Pending
 from services.gateway.images import decode_image, encode_png
 from services.launcher import free_port, parse_replicas
-from services.zconfig import ZenohSettings, build_config, config_dict, open_session
 from services.zrpc import query, replica_key
 from tests.fixtures.bodies import b64, encoded, frame
 from tests.fixtures.network import endpoint
