@@ -58,7 +58,8 @@ def proxies(checkpoint: str, data: list[str], every: int = 15, batch: int = 4, s
         lat["planned"].append(((planned - fut) ** 2).mean(dim=(1, 2, 3, 4)))
         # grounding: the same frames planned under another task's instruction; a planner that
         # reads the instruction predicts the recorded future worse then
-        others = [next(x for x in instructions[(instructions.index(t) + 1):] + instructions if x != t)
+        # (a batch whose only instruction is the data's only one has nothing to swap: skipped)
+        others = [next((x for x in instructions[(instructions.index(t) + 1):] + instructions if x != t), t)
                   for t in b["instruction"]]
         if others != list(b["instruction"]):
             wrong = policy.plan(cur, policy.ground(b["frames"][:, 0, 0], others), generator=gen)
