@@ -23,16 +23,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from services.launcher import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 TASK = "pick-red-cube-left"
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _simulate(url: str, future: bool, episodes: int, seed: int, video: str) -> tuple[float, float, int]:
@@ -57,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--seed", type=int, default=424242)
     a = ap.parse_args(argv)
-    port, zport = _free_port(), _free_port()
+    port, zport = free_port(), free_port()
     src = ["--preset", a.preset] if a.preset else (["--checkpoint", a.checkpoint] if a.checkpoint else [])
     serve = subprocess.Popen([sys.executable, "-m", "services.cli", "serve", *src, "--http-port", str(port),
                               "--zenoh-listen", f"tcp/127.0.0.1:{zport}"], cwd=ROOT,

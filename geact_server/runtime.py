@@ -75,7 +75,7 @@ class GroundingCache:
 
         with self._lock:
             spans = {t: self._spans.get(t) for t in instructions}
-            missing = list(dict.fromkeys(t for t, s in spans.items() if s is None))
+            missing = [t for t, s in spans.items() if s is None]  # each distinct instruction once
             for t in spans:
                 if spans[t] is not None:
                     self._spans.move_to_end(t)

@@ -251,7 +251,8 @@ class Worker:
     def _compute(self, batcher: Batcher, nice: int = 0) -> None:
         if nice and sys.platform == "linux":
             # Linux niceness is per thread: the decode thread yields the cores to the action path
-            # (measured on 2 cores: with equal priority, asking for futures cost each chunk 10-20%).
+            # (the benchmarks/futures_latency.py steps on 2 cores: futures cost a chunk +10-20% at
+            # equal priority, +4-11% at nice 19; runs of 8-24 calls, so the gap is near their noise).
             try:
                 os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
             except OSError:

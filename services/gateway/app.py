@@ -170,7 +170,7 @@ class Gateway:
         """When the decode started beside the IDM finishes: keep its frames for GET /futures, show
         them in the console, publish them on the robot's futures key. Runs on the event loop."""
         chunk_id, robot_id = chunk.chunk_id, chunk.robot_id
-        self.futures.expect(chunk_id, robot_id)
+        self.futures.expect(chunk_id)
 
         def done(task: "asyncio.Future") -> None:
             if task.cancelled():

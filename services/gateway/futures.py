@@ -8,58 +8,46 @@ fetches its frames costs at most that many entries, each ~5 MB of raw uint8 fram
 from __future__ import annotations
 
 import asyncio
-import time
 from collections import OrderedDict
-from dataclasses import dataclass
-from typing import Optional
 
 from geact_proto import NotFound, PredictedFrames, StageTimeout
-
-
-@dataclass
-class _Entry:
-    robot_id: Optional[str]
-    frames: "asyncio.Future[PredictedFrames]"
-    created: float
 
 
 class FutureStore:
     def __init__(self, capacity: int):
         self.capacity = capacity
-        self._entries: "OrderedDict[str, _Entry]" = OrderedDict()
+        self._entries: "OrderedDict[str, asyncio.Future[PredictedFrames]]" = OrderedDict()
 
-    def expect(self, chunk_id: str, robot_id: Optional[str]) -> "asyncio.Future[PredictedFrames]":
+    def expect(self, chunk_id: str) -> None:
         """A slot for a chunk's frames, filled by `resolve`/`fail`; evicts the oldest beyond capacity."""
-        fut: asyncio.Future = asyncio.get_running_loop().create_future()
-        self._entries[chunk_id] = _Entry(robot_id, fut, time.monotonic())
+        self._entries[chunk_id] = asyncio.get_running_loop().create_future()
         while len(self._entries) > self.capacity:
             _, old = self._entries.popitem(last=False)
-            if not old.frames.done():
-                old.frames.cancel()
-        return fut
+            if not old.done():
+                old.cancel()
 
     def resolve(self, chunk_id: str, frames: PredictedFrames) -> None:
-        e = self._entries.get(chunk_id)
-        if e is not None and not e.frames.done():
-            e.frames.set_result(frames)
+        fut = self._entries.get(chunk_id)
+        if fut is not None and not fut.done():
+            fut.set_result(frames)
 
     def fail(self, chunk_id: str, err: BaseException) -> None:
-        e = self._entries.get(chunk_id)
-        if e is not None and not e.frames.done():
-            e.frames.set_exception(err)
-            e.frames.exception()  # retrieved: no "exception was never retrieved" if nobody fetches
+        fut = self._entries.get(chunk_id)
+        if fut is not None and not fut.done():
+            fut.set_exception(err)
+            fut.exception()  # retrieved: no "exception was never retrieved" if nobody fetches
 
     async def get(self, chunk_id: str, wait_s: float) -> PredictedFrames:
         """The frames, waiting up to `wait_s` for a decode still running. Raises NotFound for an
         id this gateway does not hold, the decode's own error if it failed (503 naming the stage),
         StageTimeout if it is still running after `wait_s`."""
-        e = self._entries.get(chunk_id)
-        if e is None or e.frames.cancelled():
+        fut = self._entries.get(chunk_id)
+        if fut is None or fut.cancelled():
             raise NotFound(f"chunk_id: no predicted frames for {chunk_id!r}", field="chunk_id",
                            expected=f"the chunk_id of one of the last {self.capacity} chunks asked with "
                                     "return_future=true", received=chunk_id)
         try:
-            return await asyncio.wait_for(asyncio.shield(e.frames), wait_s)
+            return await asyncio.wait_for(asyncio.shield(fut), wait_s)
         except asyncio.TimeoutError:
             raise StageTimeout(f"predicted frames for chunk {chunk_id!r} not decoded within {wait_s:g} s "
                                "(wait_s); ask again", stage="decode") from None
