@@ -75,7 +75,10 @@ def write_model_card(out: Path, state: dict) -> Path:
     results = out / "eval" / "results.md"
     lines = [f"# GE-Act 2.0 `{cfg['preset']}` checkpoint from `geact recipe {cfg['name']}`", "",
              "Trained end to end on this repository's simulated ALOHA by one command:", "",
-             f"    geact recipe {cfg['name']} --out {out}", "",
+             f"    geact recipe {cfg['name']} --out {out}" + (f" --init {cfg['init']}" if cfg.get("init") else ""), "",
+             *([f"It continues `{cfg['init']}` (that checkpoint's card says how it was made): its CoAE is kept "
+                "frozen, and the planner and the IDM start from its weights and statistics.", ""]
+               if cfg.get("init") else []),
              "## Data", "",
              f"Scripted-expert demonstrations (`robot_client record`), {cfg['episodes']} per task: "
              + ", ".join(f"`{t}`" for t in cfg["tasks"]) + ".", "",
@@ -92,6 +95,9 @@ def write_model_card(out: Path, state: dict) -> Path:
               "|---|---|---|---|---|---|---|"]
     done = state.get("done", {})
     for stage in ("coae", "svp", "idm", "cotrain"):
+        if stage == "coae" and cfg.get("init"):
+            lines.append(f"| coae | kept from `{cfg['init']}` | | | | | |")
+            continue
         run, summ = cfg[stage], _stage_summary(out / stage)
         wall = done.get("svp+idm" if stage in ("svp", "idm") else stage, {}).get("seconds")
         lines.append(f"| {stage} | {summ.get('steps', run['steps'])} | {run['batch']} | {run['lr']} | "

@@ -16,8 +16,12 @@ def register(app: typer.Typer) -> None:
                resume: bool = typer.Option(False, help="continue: skip finished steps, resume interrupted ones"),
                tasks: Optional[list[str]] = typer.Option(None, "--tasks", help="record/train these tasks instead"),
                device: str = typer.Option("cpu", help="cpu or cuda (training children use CUDA when present)"),
-               only: Optional[list[str]] = typer.Option(None, "--only", help="run only these steps")) -> None:
+               only: Optional[list[str]] = typer.Option(None, "--only", help="run only these steps"),
+               init: Optional[Path] = typer.Option(None, help="continue this checkpoint: its CoAE encodes the "
+                                                             "cache, svp and idm start from it (recipe "
+                                                             "`continue` defaults to checkpoints/sim)")) -> None:
         """Record demonstrations, train coae -> svp || idm -> cotrain (KASO), export, evaluate."""
+        import dataclasses
         import sys
 
         from geact_server.registry import UnknownNameError
@@ -42,6 +46,11 @@ def register(app: typer.Typer) -> None:
                 except KeyError as e:
                     raise typer.BadParameter(str(e).strip("'\""), param_hint="--tasks") from None
             cfg = cfg.with_tasks(tuple(tasks))
+        if init is not None:
+            if not (init / "config.json").is_file() and not (init / "latest.json").is_file():
+                raise typer.BadParameter(f"expected a checkpoint or training-run folder, got {str(init)!r}",
+                                         param_hint="--init")
+            cfg = dataclasses.replace(cfg, init=str(init))
         try:
             state = RecipeRun(cfg, out, resume=resume, device=device).run(only=list(only or []))
         except RecipeStopped as e:

@@ -47,6 +47,9 @@ class RecipeConfig:
     eval_episodes: int = 20  # per task, on seeds 0.. (recording uses seeds >= RECORD_SEED_BASE)
     eval_seed: int = 0
     jobs: int = 2  # processes run side by side (recording; svp || idm); 2 cores here
+    # Continue from this checkpoint instead of training from nothing: its frozen CoAE encodes the
+    # cache (the coae step is skipped) and svp, idm start from its weights and statistics.
+    init: str | None = None
 
     def __post_init__(self) -> None:
         require(self.episodes >= 1, "RecipeConfig", "episodes", ">= 1", self.episodes)
@@ -80,6 +83,16 @@ RECIPES.register("quick", RecipeConfig(
     idm=StageRun(steps=3000, batch=16, lr=3e-4, warmup=100),
     cotrain=StageRun(steps=100, batch=8, lr=1e-4, warmup=10),
     eval_episodes=10,
+))
+# Continues the shipped checkpoint (`--init` names another): twice the demonstrations (the first 60 per
+# task are the ones it was trained on, the seeds being the same), its CoAE kept frozen, the planner and
+# the IDM trained on, then KASO. Sized so it fits one working session beside the first recording.
+RECIPES.register("continue", RecipeConfig(
+    name="continue", preset="sim", tasks=PICK_TASKS, episodes=120, init="checkpoints/sim",
+    coae=StageRun(steps=1, batch=1, lr=1e-4, warmup=0),  # unused: the CoAE comes from `init`
+    svp=StageRun(steps=2400, batch=8, lr=3e-4, warmup=50),
+    idm=StageRun(steps=8000, batch=16, lr=3e-4, warmup=100),
+    cotrain=StageRun(steps=150, batch=8, lr=1e-4, warmup=10),
 ))
 # The test suite's: every step of the real recipe on tiny models and two short episodes, in seconds.
 RECIPES.register("debug", RecipeConfig(

@@ -3,7 +3,8 @@
     <out>/recipe.json          the config, each finished step's wall time, the recording seeds
     <out>/logs/<step>.log      every child's stdout/stderr
     <out>/data/<task>/         LeRobot v3 demonstrations (`robot_client record`)
-    <out>/coae|svp|idm|cotrain/ training runs (`geact train`: log.jsonl, checkpoints/, latest.json)
+    <out>/coae|svp|idm|cotrain/ training runs (`geact train`: log.jsonl, checkpoints/, latest.json);
+                               no coae/ when the recipe continues a checkpoint (`init`)
     <out>/cache/               the latent cache (frames encoded by the trained, frozen CoAE)
     <out>/pretrained/          SVP from svp + IDM from idm: where cotrain starts
     <out>/checkpoint/          the exported result (half precision) + MODEL_CARD.md
@@ -70,13 +71,19 @@ class RecipeRun:
     def state_file(self) -> Path:
         return self.out / "recipe.json"
 
+    @property
+    def coae_source(self) -> Path:
+        """The checkpoint whose frozen CoAE encodes the cache and where svp and idm start."""
+        return Path(self.cfg.init) if self.cfg.init else self.out / "coae"
+
     def load_state(self) -> dict:
         if self.state_file.is_file():
             state = json.loads(self.state_file.read_text())
-            if state["recipe"]["name"] != self.cfg.name or state["recipe"]["tasks"] != list(self.cfg.tasks):
-                raise RecipeError(f"{self.out}: holds recipe {state['recipe']['name']!r} with tasks "
-                                  f"{state['recipe']['tasks']}, not {self.cfg.name!r} with {list(self.cfg.tasks)}; "
-                                  "use another --out")
+            old = state["recipe"]
+            if (old["name"], old["tasks"], old.get("init")) != (self.cfg.name, list(self.cfg.tasks), self.cfg.init):
+                raise RecipeError(f"{self.out}: holds recipe {old['name']!r} with tasks {old['tasks']} from "
+                                  f"{old.get('init')}, not {self.cfg.name!r} with {list(self.cfg.tasks)} from "
+                                  f"{self.cfg.init}; use another --out")
             return state
         return {"recipe": self.cfg.to_dict(), "done": {}, "started_unix": int(time.time()), "machine": machine()}
 
@@ -104,8 +111,9 @@ class RecipeRun:
         # Own session: a terminal's Ctrl-C reaches only the recipe, which forwards SIGTERM, so every
         # child checkpoints instead of dying mid-step.
         proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=self.env(threads),
-                                preexec_fn=_own_session, cwd=os.getcwd())
+                                start_new_session=True, cwd=os.getcwd())
         f.close()
+        _share_niceness(proc.pid)
         child = Child(name, proc, log, progress)
         self.children.append(child)
         return child
@@ -206,7 +214,7 @@ class RecipeRun:
         self.wait(kids, bar)
 
     def step_cache(self, bar) -> None:
-        argv = [sys.executable, "-m", "recipes.cache", "--checkpoint", str(self.out / "coae"),
+        argv = [sys.executable, "-m", "recipes.cache", "--checkpoint", str(self.coae_source),
                 "--cache", str(self.out / "cache")]
         for d in self.data_dirs():
             argv += ["--data", d]
@@ -270,12 +278,15 @@ class RecipeRun:
         if step == "record":
             self.step_record(state, bar)
         elif step == "coae":
-            self.train([("coae", c.coae, None, None)], bar)
+            if c.init:  # continuing: the init checkpoint's CoAE stays frozen (the cache is encoded by it)
+                bar.say(f"[recipe] coae: kept from {c.init}")
+            else:
+                self.train([("coae", c.coae, None, None)], bar)
         elif step == "cache":
             self.step_cache(bar)
         elif step == "svp+idm":
             cache = self.out / "cache"
-            jobs = [("svp", c.svp, self.out / "coae", cache), ("idm", c.idm, self.out / "coae", cache)]
+            jobs = [("svp", c.svp, self.coae_source, cache), ("idm", c.idm, self.coae_source, cache)]
             if c.jobs >= 2:
                 self.train(jobs, bar)
             else:
@@ -291,16 +302,16 @@ class RecipeRun:
             self.step_eval(state, bar)
 
 
-def _own_session() -> None:
-    """Child side, before exec: a new session (see spawn), keeping the recipe's priority. With the
-    kernel's autogroup scheduling every session competes as one group whatever its nice value, so
-    the new group gets the recipe's niceness (`nice geact recipe ...` then still yields the CPU)."""
-    os.setsid()
+def _share_niceness(pid: int) -> None:
+    """Give a child's new session (see spawn) the recipe's priority. With the kernel's autogroup
+    scheduling every session competes as one group whatever its nice value, so the group gets the
+    recipe's niceness (`nice geact recipe ...` then still yields the CPU). Written from the parent
+    after Popen returns (the child has called setsid by then): no Python runs between fork and exec."""
     try:
-        with open("/proc/self/autogroup", "w") as f:
+        with open(f"/proc/{pid}/autogroup", "w") as f:
             f.write(str(os.getpriority(os.PRIO_PROCESS, 0)))
     except OSError:
-        pass  # no autogroup (or not allowed): plain nice values apply
+        pass  # no autogroup (or not allowed), or the child already exited: plain nice values apply
 
 
 # ---------------------------------------------------------------------- progress
@@ -364,7 +375,7 @@ class Bars:
             self.p.start()
 
     def start(self, step: str) -> None:
-        self._say(f"[recipe] {step} ...")
+        self.say(f"[recipe] {step} ...")
 
     def child(self, c: Child) -> None:
         done, total = c.progress()
@@ -374,12 +385,12 @@ class Bars:
             self.p.update(self.tasks[c.name], completed=done, total=total or None)
         elif time.monotonic() - self._last > 60:
             self._last = time.monotonic()
-            self._say(f"[recipe] {c.name}: {done}/{total}")
+            self.say(f"[recipe] {c.name}: {done}/{total}")
 
     def finish(self, step: str) -> None:
-        self._say(f"[recipe] {step} done")
+        self.say(f"[recipe] {step} done")
 
-    def _say(self, msg: str) -> None:
+    def say(self, msg: str) -> None:
         if self.live:
             self.p.console.print(msg)
         else:

@@ -92,8 +92,30 @@ def test_finished_run_needs_resume_and_then_does_nothing(finished):
     assert time.monotonic() - t0 < 60
 
 
+def test_init_continues_a_checkpoint_with_its_coae_frozen(finished, tmp_path):
+    """`--init`: no coae run, the cache is encoded by the init checkpoint's CoAE, and the merged
+    checkpoint carries that CoAE unchanged (svp and idm started from it and trained on)."""
+    init = finished[0] / "checkpoint"
+    out = tmp_path / "continued"
+    proc = _recipe(out, "--init", str(init), "--only", "record", "--only", "coae", "--only", "cache",
+                   "--only", "svp+idm", "--only", "merge")
+    text = proc.communicate(timeout=900)[0]
+    assert proc.returncode == 0, text
+    assert f"coae: kept from {init}" in text and not (out / "coae").exists()
+    state = json.loads((out / "recipe.json").read_text())
+    assert state["recipe"]["init"] == str(init) and {"coae", "cache", "merge"} <= set(state["done"])
+    before, after = load_file(str(init / "coae.safetensors")), load_file(str(out / "pretrained" / "coae.safetensors"))
+    assert before.keys() == after.keys()
+    assert all(torch.equal(before[k].float(), after[k].float()) for k in before)
+    start = [json.loads(line) for line in (out / "svp" / "log.jsonl").read_text().splitlines()][0]
+    assert str(init) in json.dumps(start)
+    other = _recipe(out, "--resume")  # the same folder from nothing: refused, naming the init
+    assert other.wait(timeout=120) == 1 and "from None" in other.communicate()[0]
+
+
 def test_registry_and_configs():
-    assert set(RECIPES.names()) >= {"sim", "quick", "debug"}
+    assert set(RECIPES.names()) >= {"sim", "quick", "continue", "debug"}
+    assert RECIPES.get("continue").init == "checkpoints/sim" and RECIPES.get("sim").init is None
     assert RECIPES.get("sim").tasks == PICK_TASKS and len(PICK_TASKS) == 6
     with pytest.raises(Exception, match="warmup"):
         StageRun(steps=10, batch=1, lr=1e-3, warmup=11)
