@@ -39,7 +39,6 @@ from geact_proto import (
     ValidationFailure,
     error_packb,
     liveliness_key,
-    stage_key,
 )
 from geact_proto.zconfig import ZenohSettings, open_session
 
@@ -164,10 +163,9 @@ class Worker:
                      self.metrics_port)
 
         for stage, handler in self.handlers.items():
-            for key in (stage_key(stage), replica_key(stage.value, self.worker_id)):
-                q = session.declare_queryable(key, zenoh.handlers.FifoChannel(1024))
-                self._queryables.append(q)
-                self._spawn(f"recv-{stage.value}", self._receive, q.handler, stage)
+            q = session.declare_queryable(replica_key(stage.value, self.worker_id), zenoh.handlers.FifoChannel(1024))
+            self._queryables.append(q)
+            self._spawn(f"recv-{stage.value}", self._receive, q.handler, stage)
         hq = session.declare_queryable(health_key(self.worker_id), zenoh.handlers.FifoChannel(64))
         self._queryables.append(hq)
         self._spawn("health", self._health, hq.handler)

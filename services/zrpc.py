@@ -19,8 +19,8 @@ from geact_proto.keys import check_key_chunk
 
 
 def replica_key(stage: str, worker_id: str) -> str:
-    """`geact/v1/stages/{stage}/{worker_id}`: every worker also answers the plain stage key, so
-    clients that do not track replicas keep working."""
+    """`geact/v1/stages/{stage}/{worker_id}`, the one key a worker answers a stage on: a get on a
+    wildcard or on the bare stage prefix would reach every replica and each would compute."""
     return f"{stage_key(stage)}/{check_key_chunk(worker_id, 'worker_id')}"
 
 

@@ -29,7 +29,10 @@ class Stage(str, Enum):
 
 
 # Which stages each worker process serves: the SVP worker holds the CoAE (encode/decode) and the
-# DiT (plan) in one process so latents never leave its GPU between encode and plan.
+# DiT (plan), the two models that share the latent layout, on one device. The latents still pass
+# through the gateway between encode and plan (plan also needs grounding's states, and grounding
+# runs beside encode), possibly to another svp replica: 3 views x 24 tokens x C floats, small beside the
+# frames; one fused encode+plan hop would wait for grounding before it could start encoding.
 WORKER_STAGES: Final[Mapping[str, tuple[Stage, ...]]] = MappingProxyType({
     "grounding": (Stage.GROUNDING,),
     "svp": (Stage.ENCODE, Stage.PLAN, Stage.DECODE),
