@@ -177,7 +177,7 @@ def gateway(
     from geact_proto.zconfig import ZenohSettings
 
     from services.gateway import GatewaySettings, StageTimeouts, create_app
-    from services.gateway.app import serve_http
+    from services.gateway.server import serve_http
 
     _logging(log_level)
     settings = GatewaySettings(

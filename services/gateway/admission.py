@@ -1,7 +1,7 @@
 """Requests in flight, and the gateway's drain on SIGTERM (docs/serving.md, "Soak and chaos").
 
 Every request (POST /act, a Zenoh observation, an openpi frame) runs inside `admit()` and
-`guard()`. On SIGTERM the HTTP server (app.serve_http) calls `drain()`: from then on a new request
+`guard()`. On SIGTERM the HTTP server (server.serve_http) calls `drain()`: from then on a new request
 is refused at once with 503 `unavailable` (stage `gateway`); the ones in flight finish normally
 while the workers still serve them; whatever is still running `drain_s` later is abandoned and
 answered with 503 too. Only then does uvicorn close its socket and the Zenoh session closes, so

@@ -19,6 +19,7 @@ from services.gateway.images import decode_image
 FIELDS = ("embodiment", "instruction", "images", "state", "robot_id", "return_future")
 JSON_TYPES = ("application/json",)
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
+MSGPACK = MSGPACK_TYPES[0]  # the one the gateway answers with (Accept: any of MSGPACK_TYPES)
 
 
 @dataclass(frozen=True)

@@ -12,10 +12,6 @@ from __future__ import annotations
 
 from services.gateway.console.store import ConsoleStore
 
-__all__ = ["ConsoleStore", "add_console_routes"]
-
-
-def add_console_routes(*args, **kwargs):
-    from services.gateway.console.routes import add_console_routes as add
-
-    return add(*args, **kwargs)
+# The routes (services.gateway.console.routes.router) are not imported here: they depend on the
+# gateway's deps, and the gateway imports this package for ConsoleStore.
+__all__ = ["ConsoleStore"]

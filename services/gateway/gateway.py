@@ -1,0 +1,129 @@
+"""The gateway's live state: one `Gateway` per app, built in the app's lifespan (app.py) and handed
+to the routes through `deps.GatewayDep`. It owns what outlives a request (the Zenoh session's
+users: replica tracking, the orchestrator, the thread pools, the console, the futures store) and
+runs one request end to end (`act`), whichever front door it came through (HTTP, Zenoh, openpi).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Optional
+
+import msgpack
+
+from geact_proto import ActionChunk, PredictedFrames, action_key, futures_key
+
+from services.gateway.admission import Admission
+from services.gateway.console import ConsoleStore
+from services.gateway.futures import FutureStore
+from services.gateway.metrics import Metrics
+from services.gateway.observations import ObservationServer
+from services.gateway.orchestrator import Orchestrator
+from services.gateway.replicas import ReplicaTracker
+from services.gateway.request import ActRequest
+from services.gateway.settings import GatewaySettings
+from services.zrpc import HEALTH_SELECTOR
+
+log = logging.getLogger("geact.gateway")
+
+
+class Gateway:
+    """The live state the routes use; built in lifespan."""
+
+    def __init__(self, settings: GatewaySettings, session: Any, metrics: Metrics):
+        self.settings = settings
+        self.session = session
+        self.metrics = metrics
+        self.executor = ThreadPoolExecutor(settings.zenoh_threads, thread_name_prefix="zget")
+        self.replicas = ReplicaTracker().start(session)
+        self.orchestrator = Orchestrator(session, self.replicas, settings.timeouts, metrics, self.executor)
+        self.observations: Optional[ObservationServer] = None
+        self.admission = Admission()  # requests in flight; the drain on SIGTERM (server.serve_http)
+        # The console keeps the latest request per robot (references, no copies) and encodes its
+        # thumbnails in a thread of its own, so a busy browser never competes with stage hops.
+        self.console = (ConsoleStore(settings.console_robots, settings.console_window_s)
+                        if settings.console_robots > 0 else None)
+        self.console_pool = ThreadPoolExecutor(1, thread_name_prefix="console")
+        self.futures = FutureStore(settings.futures_kept)  # predicted frames by chunk_id (GET /futures)
+
+    def close(self) -> None:
+        if self.observations is not None:
+            self.observations.stop()
+        self.replicas.stop()
+        self.executor.shutdown(wait=False, cancel_futures=True)
+        self.console_pool.shutdown(wait=False, cancel_futures=True)
+
+    async def model_name(self) -> str:
+        """The model the workers run (from a health reply), else the configured name."""
+        if self.orchestrator.model is None:
+            def ask() -> Optional[str]:
+                for reply in self.session.get(HEALTH_SELECTOR, timeout=0.5):
+                    if reply.ok is not None:
+                        try:
+                            return str(msgpack.unpackb(reply.ok.payload.to_bytes())["model"])
+                        except Exception:
+                            continue
+                return None
+            self.orchestrator.model = await asyncio.get_running_loop().run_in_executor(self.executor, ask)
+        return self.orchestrator.model or self.settings.model_name or "unknown"
+
+    async def act(self, req: ActRequest, *, publish: bool, parse_ms: Optional[float] = None) -> ActionChunk:
+        """`parse_ms`: what decoding the body cost the caller (HTTP, openpi), for the console.
+        With return_future the chunk comes back at once and its predicted frames follow
+        (`_follow`: GET /futures/{chunk_id} and the robot's futures key)."""
+        t0 = time.perf_counter()
+        with self.admission.admit():  # 503 at once while the gateway shuts down
+            await self.model_name()
+            chunk, decode = await self.admission.guard(self.orchestrator.act(req.observation, req.return_future))
+        if decode is not None:
+            self._follow(chunk, decode, t0)
+        if publish and self.settings.publish_actions:
+            # The topic carries the chunk only: predicted frames have their own key (~100x its size).
+            self.session.put(action_key(req.observation.robot_id), chunk.packb())
+        elapsed = time.perf_counter() - t0
+        self.metrics.request_seconds.labels("act").observe(elapsed)
+        if self.console is not None:
+            timing = dict(chunk.timing_ms, total=elapsed * 1e3 + (parse_ms or 0.0))
+            if parse_ms is not None:
+                timing["parse"] = parse_ms
+            try:
+                self.console.record(req.observation, chunk, None, timing)  # references only: O(1)
+            except Exception:  # the console must never fail a request
+                log.exception("console: could not record the request")
+        return chunk
+
+    def _follow(self, chunk: ActionChunk, decode: "asyncio.Future", t0: float) -> None:
+        """When the decode started beside the IDM finishes: keep its frames for GET /futures, show
+        them in the console, publish them on the robot's futures key. Runs on the event loop."""
+        chunk_id, robot_id = chunk.chunk_id, chunk.robot_id
+        self.futures.expect(chunk_id)
+
+        def done(task: "asyncio.Future") -> None:
+            if task.cancelled():
+                return
+            err = task.exception()
+            if err is not None:
+                self.futures.fail(chunk_id, err)
+                return
+            frames, hop = task.result()
+            result = PredictedFrames(chunk_id=chunk_id, frames=frames, robot_id=robot_id,
+                                     timing_ms={"decode": hop.get("decode", 0.0),
+                                                "total": (time.perf_counter() - t0) * 1e3})
+            self.futures.resolve(chunk_id, result)
+            self.metrics.request_seconds.labels("futures").observe(result.timing_ms["total"] / 1e3)
+            if self.console is not None:
+                self.console.attach_future(robot_id or "default", chunk_id, frames)
+            if self.settings.publish_actions and robot_id is not None:
+                # ~5 MB of raw frames: packed off the event loop
+                self.executor.submit(self._publish_futures, robot_id, result)
+
+        decode.add_done_callback(done)
+
+    def _publish_futures(self, robot_id: str, frames: PredictedFrames) -> None:
+        try:
+            self.session.put(futures_key(robot_id), frames.packb())
+        except Exception:  # a closing session, an oversized payload: the HTTP path still has them
+            log.warning("could not publish the predicted frames of %s", frames.chunk_id, exc_info=True)

@@ -1,0 +1,76 @@
+"""The OpenAPI description of POST /act, generated from geact_proto's constants and embodiment
+registry, so the document a client reads (and schemathesis fuzzes from, tests/services/
+test_hostile_http.py) cannot drift from what the gateway checks. The route reads the body itself
+(request.py: JSON or msgpack, images decoded off the event loop), so FastAPI cannot derive this
+schema from a model: it is written here, once.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from geact_proto import (
+    DENSE_ACTIONS,
+    EMBODIMENT_REGISTRY,
+    EMBODIMENTS,
+    EXECUTE_N,
+    IMAGE_SIZE,
+    MAX_ACTION_DIM,
+    MAX_INSTRUCTION_CHARS,
+    SPARSE_ACTIONS,
+    Observation,
+)
+from geact_proto.keys import ROBOT_ID_RE
+
+from services.gateway.request import FIELDS, MSGPACK, ActRequest
+
+H, W = IMAGE_SIZE
+EXAMPLE = EMBODIMENT_REGISTRY[EMBODIMENTS[0]]  # the embodiment the examples are written for
+VIEWS = "; ".join(f"{e.name}: {', '.join(e.views)}" for e in EMBODIMENT_REGISTRY.values())
+DOFS = ", ".join(f"{e.name} {e.dof}" for e in EMBODIMENT_REGISTRY.values())
+
+ACT_SUMMARY = f"Observation -> action chunk ({DENSE_ACTIONS} dense + {SPARSE_ACTIONS} sparse actions)"
+
+
+def _json_schema() -> dict[str, Any]:
+    properties = {
+        "embodiment": {"type": "string", "enum": list(EMBODIMENTS), "example": EXAMPLE.name},
+        "instruction": {"type": "string", "minLength": 1, "maxLength": MAX_INSTRUCTION_CHARS},
+        "images": {"type": "object",
+                   "description": f"view name -> base64 JPEG or PNG of {H}x{W} (HxW), one per view of the "
+                                  f"embodiment ({VIEWS}; GET /metadata)",
+                   "propertyNames": {"enum": sorted({v for e in EMBODIMENT_REGISTRY.values() for v in e.views})},
+                   "additionalProperties": {"type": "string", "format": "byte"}},
+        "state": {"type": "array", "items": {"type": "number"}, "minItems": 1, "maxItems": MAX_ACTION_DIM,
+                  "description": f"proprio: the embodiment's dof finite floats ({DOFS})",
+                  "example": [0.0] * EXAMPLE.dof},
+        "robot_id": {"type": "string", "default": Observation.model_fields["robot_id"].default,
+                     "pattern": f"^{ROBOT_ID_RE.pattern}$"},
+        "return_future": {"type": "boolean", "default": ActRequest.return_future},
+    }
+    # The parser (request.py:from_document) is what accepts or refuses a field: one list for both.
+    assert tuple(properties) == FIELDS, (tuple(properties), FIELDS)
+    return {"type": "object", "required": ["embodiment", "instruction", "images", "state"],
+            "additionalProperties": False, "properties": properties}
+
+
+ACT_OPENAPI: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": _json_schema()},
+            MSGPACK: {"schema": {"type": "string", "format": "binary",
+                                 "description": f"the same fields; images as JPEG/PNG bytes or uint8 [{H},{W},3] "
+                                                "arrays in the geact tensor codec"}},
+        },
+    },
+    "responses": {"200": {"description": f"geact_proto.ActionChunk: actions [{DENSE_ACTIONS}, dof], sparse_actions "
+                                         f"[{SPARSE_ACTIONS}, dof], execute the first {EXECUTE_N} (JSON, or "
+                                         f"msgpack with Accept: {MSGPACK})"},
+                  "401": {"description": "missing/wrong bearer token"},
+                  "408": {"description": "the body did not arrive within the body timeout (slow client)"},
+                  "413": {"description": "body over the cap"},
+                  "415": {"description": "content type is neither JSON nor msgpack"},
+                  "422": {"description": "a field is wrong; the envelope names it"},
+                  "503": {"description": "a stage has no live worker or timed out; the envelope names it"}},
+}
