@@ -12,10 +12,10 @@ from typing import Optional
 from geact_proto import EMBODIMENTS, MAX_ACTION_DIM
 
 from geact_server.models.coae_config import COAE_PRESETS, CoAEConfig
-from geact_server.models.idm import IDMConfig
-from geact_server.models.svp import SVPConfig
+from geact_server.models.idm_config import IDMConfig
+from geact_server.models.svp_config import SVPConfig
 from geact_server.models.vlm_configs import VLM_PRESETS, VLMConfig
-from geact_server.objectives.meanflow import MeanFlowConfig
+from geact_server.objectives.meanflow_config import MeanFlowConfig
 from geact_server.registry import Registry
 from geact_server.schedule import ScheduleConfig
 from geact_server.validation import require

@@ -4,6 +4,9 @@ adaLN-single (PixArt-alpha / LTX-Video): one shared MLP maps the conditioning ve
 modulation values and every block adds its own learned 6xD table. docs/design.md's parameter
 arithmetic shows this is the only block design that lands on the paper's 2.51B (SVP) and 0.56B
 (IDM); per-block adaLN-zero would give 3.36B.
+
+These modules set no initial values of their own beyond PyTorch's defaults (their tables start at
+zero): the model that owns them (SVP, IDM) sets every parameter once, in its `initialize_weights`.
 """
 
 from __future__ import annotations
@@ -29,15 +32,12 @@ def sinusoid(t: torch.Tensor, dim: int, max_period: float = 10_000.0) -> torch.T
 
 
 class TimeEmbedder(nn.Module):
-    """Sinusoid -> MLP. `zero_init` zeroes the last layer so a new SVP's du/dt starts at 0 (App. B.3)."""
+    """Sinusoid -> MLP (the SVP zero-inits the last layer so its du/dt starts at 0, App. B.3)."""
 
-    def __init__(self, dim: int, freq_dim: int = 256, zero_init: bool = False):
+    def __init__(self, dim: int, freq_dim: int = 256):
         super().__init__()
         self.freq_dim = freq_dim
         self.mlp = nn.Sequential(nn.Linear(freq_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
-        if zero_init:
-            nn.init.zeros_(self.mlp[2].weight)
-            nn.init.zeros_(self.mlp[2].bias)
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:  # t [...] -> [..., dim]
         return self.mlp(sinusoid(t, self.freq_dim).to(self.mlp[0].weight.dtype))
@@ -76,7 +76,7 @@ class AdaLNSingleBlock(nn.Module):
         self.norm3 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         hidden = int(dim * mlp_ratio)
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, dim))
-        self.table = nn.Parameter(torch.randn(6, dim) / dim**0.5)
+        self.table = nn.Parameter(torch.zeros(6, dim))  # the owning model's initialize_weights draws it
 
     def forward(self, x: torch.Tensor, mod: torch.Tensor, context: Optional[torch.Tensor],
                 ctx_mask: Optional[torch.Tensor] = None, attn_groups: int = 1,
@@ -99,15 +99,14 @@ class AdaLNSingleBlock(nn.Module):
 
 
 class FinalLayer(nn.Module):
-    """adaLN-single output head (PixArt's T2IFinalLayer): shift/scale table, zero-init projection."""
+    """adaLN-single output head (PixArt's T2IFinalLayer): shift/scale table, then a projection that
+    the owning model zero-inits."""
 
     def __init__(self, dim: int, out_dim: int):
         super().__init__()
         self.norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
-        self.table = nn.Parameter(torch.randn(2, dim) / dim**0.5)
+        self.table = nn.Parameter(torch.zeros(2, dim))  # the owning model's initialize_weights draws it
         self.proj = nn.Linear(dim, out_dim)
-        nn.init.zeros_(self.proj.weight)
-        nn.init.zeros_(self.proj.bias)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:  # x [B, L, D], cond [B, G, D]
         shift, scale = (cond[..., None, :] + self.table).unbind(-2)
@@ -115,7 +114,8 @@ class FinalLayer(nn.Module):
 
 
 def init_linear(module: nn.Module) -> None:
-    """Xavier-uniform weights, zero biases, for every Linear (DiT's basic init)."""
+    """Xavier-uniform weights, zero biases, for every Linear (DiT's `_basic_init`): the first step
+    of the SVP's and the IDM's `initialize_weights`, which then set the exceptions."""
     for m in module.modules():
         if isinstance(m, nn.Linear):
             nn.init.xavier_uniform_(m.weight)

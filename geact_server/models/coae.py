@@ -48,13 +48,18 @@ def _check(cond: bool, where: str, arg: str, expected: str, got: torch.Tensor | 
 
 
 class AlignHead(nn.Module):
-    """g_k of eq. 2: a per-token 2-layer MLP from the C-d latent token to the teacher's D-d feature."""
+    """g_k of eq. 2: a per-token 2-layer MLP from the C-d latent token to the teacher's D-d feature.
+    Built with PyTorch's default init; `initialize_weights` sets its initial values (CoAE's calls it
+    for every head, and so does `teachers.fit_align_heads` for a head it adds or re-sizes)."""
 
     def __init__(self, latent_channels: int, dim: int, hidden: int):
         super().__init__()
         self.fc1 = nn.Linear(latent_channels, hidden)
         self.act = nn.GELU()
         self.fc2 = nn.Linear(hidden, dim)
+
+    def initialize_weights(self) -> None:
+        """Xavier-uniform weights, zero biases."""
         for fc in (self.fc1, self.fc2):
             nn.init.xavier_uniform_(fc.weight)
             nn.init.zeros_(fc.bias)
@@ -100,6 +105,24 @@ class CoAE(nn.Module):
         self.align_heads = nn.ModuleDict({
             t.name: AlignHead(c, t.dim, cfg.align_hidden or t.dim) for t in cfg.teachers
         })
+        self.initialize_weights()
+
+    def initialize_weights(self) -> None:
+        """Every parameter's initial value, set once, here:
+
+        - `ae`: left as it came. A new model keeps diffusers' AutoencoderDC init (PyTorch's
+          defaults); `from_dcae` hands in the DC-AE's transferred weights (Sec. 3.1), which must
+          not be overwritten.
+        - `latent_mean`/`latent_std` (buffers): 0 and 1, identity standardization until
+          `set_latent_stats` installs the corpus statistics.
+        - `align_heads`: Xavier-uniform weights, zero biases (`AlignHead.initialize_weights`).
+
+        Built on the meta device (`CoAE.load`, `Policy.from_checkpoint`) there is nothing to set:
+        the loaded tensors are assigned."""
+        if self.latent_mean.is_meta:
+            return
+        for head in self.align_heads.values():
+            head.initialize_weights()
 
     # --------------------------------------------------------------------------- construction
 

@@ -8,59 +8,14 @@ enter through adaLN-single. The IDM never sees the instruction (section 3.4.1).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Optional
 
 import torch
 from torch import nn
 
 from geact_server.models.blocks import AdaLNSingleBlock, FinalLayer, TimeEmbedder, init_linear
-from geact_server.validation import require
-
-
-@dataclass(frozen=True)
-class IDMConfig:
-    latent_channels: int = 512
-    width: int = 1152
-    heads: int = 16
-    blocks: int = 28
-    action_dim: int = 32  # joint-space, zero-padded across embodiments
-    dense: int = 52
-    sparse: int = 2
-    views: int = 3
-    frames: int = 7  # 1 current + 6 predicted
-    tokens_per_frame: int = 24
-    num_embodiments: int = 8
-    mlp_ratio: float = 4.0
-    freq_dim: int = 256
-    # False: the action-only ablation (docs/results.md, "Does the planner pay?"): the same network,
-    # but the predicted-future latents are replaced by zeros, so actions come from the current frame.
-    sees_future: bool = True
-
-    def __post_init__(self) -> None:
-        o = "IDMConfig"
-        require(self.width > 0 and self.width % self.heads == 0, o, "width",
-                f"a positive multiple of heads={self.heads}", self.width)
-        require(self.blocks >= 1, o, "blocks", ">= 1", self.blocks)
-        require(1 <= self.action_dim <= 64, o, "action_dim", "1..64", self.action_dim)
-        require(self.dense >= 1 and self.sparse >= 0, o, "dense/sparse", "dense >= 1, sparse >= 0",
-                (self.dense, self.sparse))
-        require(self.num_embodiments >= 1, o, "num_embodiments", ">= 1", self.num_embodiments)
-
-    @property
-    def action_tokens(self) -> int:
-        return self.dense + self.sparse
-
-    @property
-    def context_tokens(self) -> int:
-        return self.views * self.frames * self.tokens_per_frame
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "IDMConfig":
-        return cls(**d)
+from geact_server.models.idm_config import IDMConfig
 
 
 class IDM(nn.Module):
@@ -69,20 +24,46 @@ class IDM(nn.Module):
         self.cfg = cfg
         d, c = cfg.width, cfg.latent_channels
         self.a_in = nn.Linear(cfg.action_dim, d)
-        self.a_pos = nn.Parameter(torch.randn(cfg.action_tokens, d) * 0.02)  # dense then sparse slots
+        self.a_pos = nn.Parameter(torch.zeros(cfg.action_tokens, d))  # dense then sparse slots
         self.state_mlp = nn.Sequential(nn.Linear(cfg.action_dim, d), nn.SiLU(), nn.Linear(d, d))
         # Latent tokens keep their 512-d CoAE width; a learned (view, frame, position) embedding
         # in that space tells the cross-attention which token is which.
-        self.ctx_pos = nn.Parameter(torch.randn(cfg.context_tokens, c) * 0.02)
+        self.ctx_pos = nn.Parameter(torch.zeros(cfg.context_tokens, c))
         self.t_embed = TimeEmbedder(d, cfg.freq_dim)
         self.embodiment = nn.Embedding(cfg.num_embodiments, d)
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 6 * d))
         self.blocks = nn.ModuleList(AdaLNSingleBlock(d, cfg.heads, ctx_dim=c, mlp_ratio=cfg.mlp_ratio)
                                     for _ in range(cfg.blocks))
         self.out = FinalLayer(d, cfg.action_dim)
+        self.initialize_weights()
+
+    def initialize_weights(self) -> None:
+        """Every parameter's initial value, set once, here (the pattern of DiT's
+        `initialize_weights`; the adaLN-single modulation follows PixArt-alpha). The submodules set
+        none of their own: their tables start at zero and their Linears (and the embodiment table)
+        at PyTorch's default, and everything random is drawn below.
+
+        Left as constructed: the LayerNorm/RMSNorm affines (weight 1, bias 0). Built on the meta
+        device (`Policy.from_checkpoint`) there is nothing to set: the loaded tensors are assigned."""
+        if self.a_in.weight.is_meta:
+            return
+        d = self.cfg.width
+        # Every Linear (action/state inputs, time embedder, attention, MLPs, ada, head): Xavier-uniform
+        # weight, zero bias (DiT's basic init). The exceptions follow.
         init_linear(self)
-        nn.init.normal_(self.ada[1].weight, std=0.02)
+        # Learned embeddings: action slots, visual-context positions, embodiments, N(0, 0.02).
+        nn.init.normal_(self.a_pos, std=0.02)
+        nn.init.normal_(self.ctx_pos, std=0.02)
         nn.init.normal_(self.embodiment.weight, std=0.02)
+        # adaLN-single (PixArt-alpha): the shared modulation MLP N(0, 0.02) and every block's own 6xD
+        # table N(0, 1/D). DiT's adaLN-Zero zeroes the modulation so that each block starts as the
+        # identity; here, as in PixArt-alpha, the gates start small (~1/sqrt(D)) but not at zero.
+        nn.init.normal_(self.ada[1].weight, std=0.02)
+        for blk in self.blocks:
+            nn.init.normal_(blk.table, std=d**-0.5)
+        # Output head: shift/scale table N(0, 1/D), projection zero (DiT's and PixArt's final layer),
+        # so the velocity starts at exactly 0.
+        nn.init.normal_(self.out.table, std=d**-0.5)
         nn.init.zeros_(self.out.proj.weight)
         nn.init.zeros_(self.out.proj.bias)
 

@@ -11,7 +11,6 @@ groups of F*N tokens (the [(B*V), 168, D] layout) at no copy cost.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
 from typing import Optional
 
 import torch
@@ -19,64 +18,7 @@ from torch import nn
 
 from geact_server.models.blocks import AdaLNSingleBlock, FinalLayer, TimeEmbedder, init_linear
 from geact_server.models.layer_gate import LayerGate
-from geact_server.validation import require
-
-# ----------------------------------------------------------------------------- config
-
-
-@dataclass(frozen=True)
-class SVPConfig:
-    latent_channels: int = 512
-    width: int = 2048
-    heads: int = 32
-    shared_blocks: int = 20
-    head_blocks: int = 8  # per head: u and v each get this many blocks
-    views: int = 3
-    frames: int = 7  # 1 conditioning + 6 predicted (eq. 6 with (N_d, N_s) = (4, 2))
-    cond_frames: int = 1
-    latent_grid: tuple[int, int] = (4, 6)  # 256x384 / 64 (CoAE)
-    cross_view_every: int = 3
-    vlm_states: int = 25
-    vlm_dim: int = 2048
-    gate_hidden: int = 256
-    null_text_tokens: int = 8  # learned null-text tokens for goal-frame samples (App. B.3)
-    mlp_ratio: float = 4.0
-    freq_dim: int = 256
-
-    def __post_init__(self) -> None:
-        o = "SVPConfig"
-        require(self.width > 0 and self.width % self.heads == 0, o, "width",
-                f"a positive multiple of heads={self.heads}", self.width)
-        require(self.shared_blocks >= 1, o, "shared_blocks", ">= 1", self.shared_blocks)
-        require(self.head_blocks >= 1, o, "head_blocks", ">= 1", self.head_blocks)
-        require(1 <= self.views <= 8, o, "views", "1..8", self.views)
-        require(1 <= self.cond_frames < self.frames, o, "cond_frames", f"1..{self.frames - 1}", self.cond_frames)
-        require(self.cross_view_every >= 1, o, "cross_view_every", ">= 1", self.cross_view_every)
-        require(self.vlm_states >= 1, o, "vlm_states", ">= 1", self.vlm_states)
-        require(len(self.latent_grid) == 2 and min(self.latent_grid) >= 1, o, "latent_grid", "(h, w) >= 1",
-                self.latent_grid)
-
-    @property
-    def tokens_per_frame(self) -> int:
-        return self.latent_grid[0] * self.latent_grid[1]
-
-    @property
-    def tokens_per_view(self) -> int:
-        return self.frames * self.tokens_per_frame
-
-    @property
-    def blocks(self) -> int:
-        return self.shared_blocks + 2 * self.head_blocks
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "SVPConfig":
-        d = dict(d)
-        d["latent_grid"] = tuple(d["latent_grid"])
-        return cls(**d)
-
+from geact_server.models.svp_config import SVPConfig
 
 # ----------------------------------------------------------------------------- embedders
 
@@ -107,13 +49,13 @@ class SVP(nn.Module):
         self.cfg = cfg
         d = cfg.width
         self.gate = LayerGate(cfg.vlm_states, cfg.vlm_dim, d, cfg.gate_hidden)
-        self.null_text = nn.Parameter(torch.randn(cfg.null_text_tokens, d) * 0.02)
+        self.null_text = nn.Parameter(torch.zeros(cfg.null_text_tokens, d))
         self.x_in = nn.Linear(cfg.latent_channels, d)
         self.register_buffer("pos", sincos_3d(cfg.frames, *cfg.latent_grid, d), persistent=False)
         # Conditioning (table tab:recipes_arch): sinusoid(t) + sinusoid(r) + learned view identity.
-        self.t_embed = TimeEmbedder(d, cfg.freq_dim, zero_init=True)
-        self.r_embed = TimeEmbedder(d, cfg.freq_dim, zero_init=True)
-        self.view_embed = nn.Parameter(torch.randn(cfg.views, d) * 0.02)
+        self.t_embed = TimeEmbedder(d, cfg.freq_dim)
+        self.r_embed = TimeEmbedder(d, cfg.freq_dim)
+        self.view_embed = nn.Parameter(torch.zeros(cfg.views, d))
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 6 * d))  # adaLN-single: shared by all blocks
         self.trunk = nn.ModuleList(AdaLNSingleBlock(d, cfg.heads, mlp_ratio=cfg.mlp_ratio)
                                    for _ in range(cfg.shared_blocks))
@@ -123,22 +65,48 @@ class SVP(nn.Module):
                                       for _ in range(cfg.head_blocks))
         self.u_out = FinalLayer(d, cfg.latent_channels)
         self.v_out = FinalLayer(d, cfg.latent_channels)
-        self._init_weights()
+        self.initialize_weights()
+
+    def initialize_weights(self) -> None:
+        """Every parameter's initial value, set once, here (the pattern of DiT's
+        `initialize_weights`; the adaLN-single modulation follows PixArt-alpha). The submodules set
+        none of their own: their tables start at zero and their Linears at PyTorch's default, and
+        everything random is drawn below.
+
+        Left as constructed: the LayerNorm/RMSNorm affines (weight 1, bias 0) and the layer gate's
+        layer prior (0: every VLM layer weighted alike until trained). Built on the meta device
+        (`Policy.from_checkpoint`) there is nothing to set: the loaded tensors are assigned."""
+        if self.x_in.weight.is_meta:
+            return
+        d = self.cfg.width
+        # Every Linear (layer gate, x_in, time embedders, attention, MLPs, ada, heads): Xavier-uniform
+        # weight, zero bias (DiT's basic init). The exceptions follow.
+        init_linear(self)
+        # Learned tokens: the null-text context of goal-frame samples (App. B.3), the view identity.
+        nn.init.normal_(self.null_text, std=0.02)
+        nn.init.normal_(self.view_embed, std=0.02)
+        # adaLN-single (PixArt-alpha): the shared modulation MLP N(0, 0.02) and every block's own 6xD
+        # table N(0, 1/D). DiT's adaLN-Zero zeroes the modulation so that each block starts as the
+        # identity; here, as in PixArt-alpha, the gates start small (~1/sqrt(D)) but not at zero.
+        nn.init.normal_(self.ada[1].weight, std=0.02)
+        for blk in (*self.trunk, *self.u_blocks, *self.v_blocks):
+            nn.init.normal_(blk.table, std=d**-0.5)
+        # Time embedders' last layer zero: at step 0 u does not depend on (r, t), so the JVP
+        # correction (t - r) du/dt starts at exactly 0 (App. B.3).
+        for emb in (self.t_embed, self.r_embed):
+            nn.init.zeros_(emb.mlp[2].weight)
+            nn.init.zeros_(emb.mlp[2].bias)
+        # Output heads: shift/scale table N(0, 1/D), projection zero (DiT's and PixArt's final layer),
+        # so u and v start at exactly 0.
+        for head in (self.u_out, self.v_out):
+            nn.init.normal_(head.table, std=d**-0.5)
+            nn.init.zeros_(head.proj.weight)
+            nn.init.zeros_(head.proj.bias)
 
     def rebuild_buffers(self) -> None:
         """Recompute the fixed (non-persistent) position table, e.g. after loading on the meta device."""
         self.register_buffer("pos", sincos_3d(self.cfg.frames, *self.cfg.latent_grid, self.cfg.width),
                              persistent=False)
-
-    def _init_weights(self) -> None:
-        init_linear(self)
-        nn.init.normal_(self.ada[1].weight, std=0.02)
-        for emb in (self.t_embed, self.r_embed):  # zero-init so the JVP correction starts at 0 (App. B.3)
-            nn.init.zeros_(emb.mlp[2].weight)
-            nn.init.zeros_(emb.mlp[2].bias)
-        for head in (self.u_out, self.v_out):
-            nn.init.zeros_(head.proj.weight)
-            nn.init.zeros_(head.proj.bias)
 
     # -- conditioning ---------------------------------------------------------
 

@@ -400,8 +400,9 @@ def fit_align_heads(coae: nn.Module, teachers: Mapping[str, FrozenTeacher]) -> l
     ref = coae.latent_mean
     for key in changed:
         spec = new_cfg.teacher(key)
-        coae.align_heads[key] = AlignHead(new_cfg.latent_channels, spec.dim, new_cfg.align_hidden or spec.dim).to(
-            device=ref.device, dtype=ref.dtype)
+        head = AlignHead(new_cfg.latent_channels, spec.dim, new_cfg.align_hidden or spec.dim)
+        head.initialize_weights()
+        coae.align_heads[key] = head.to(device=ref.device, dtype=ref.dtype)
     coae.cfg = new_cfg
     return notes
 

@@ -11,20 +11,26 @@ Presets:
          package. IT DOES NOT SEE THE IMAGE: the conditioning is text-only, unlike the paper.
   debug  a tiny random Qwen3.5 (~0.5M params, the real transformers class) built in-process from
          `seed`: the full image+text grounding path at CPU-test speed, meaningless values.
+
+torch and transformers are imported only inside the functions that build an HF config or a model:
+a `VLMConfig` derives its shapes from plain dicts (the paper and tiny layouts below) or a model
+directory's config.json read as JSON, so `geact_server.presets` imports neither.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import json
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any
-
-import torch
-from transformers import AutoConfig, AutoModel, PretrainedConfig, Qwen3_5Config
+from typing import TYPE_CHECKING, Any, Mapping
 
 from geact_server.registry import Registry
 from geact_server.validation import ConfigError, require
+
+if TYPE_CHECKING:
+    import torch
+    from transformers import PretrainedConfig, Qwen3_5Config
 
 BACKENDS = ("qwen3_5", "text_encoder", "tiny_qwen3_5")
 DTYPES = ("float32", "bfloat16", "float16")
@@ -42,12 +48,9 @@ def minilm_dir() -> str:
 # ----------------------------------------------------------------------------- paper shape
 
 
-def paper_qwen35_config() -> Qwen3_5Config:
-    """Qwen3.5-2B-shaped config: 24 decoder layers ((3 x Gated DeltaNet, 1 x gated full
-    attention) x 6) => 25 states of width 2048, head_dim 256, vocab 248320; vision tower of 24
-    blocks x 1024 with patch 16 + 2x2 merge (a 256x384 frame -> 16x24 patches -> 8x12 = 96 tokens).
-    Untied LM head: with it the count is 2.722B, the appendix's 2.72B (tied would be 2.213B)."""
-    text = dict(
+def _paper_text() -> dict[str, Any]:
+    """The paper model's text stack (paper_qwen35_config's text_config), as plain Python."""
+    return dict(
         vocab_size=248320, hidden_size=2048, intermediate_size=6144, num_hidden_layers=24,
         layer_types=(["linear_attention"] * 3 + ["full_attention"]) * 6,
         num_attention_heads=8, num_key_value_heads=2, head_dim=256,
@@ -57,10 +60,19 @@ def paper_qwen35_config() -> Qwen3_5Config:
                          "partial_rotary_factor": 0.25, "mrope_section": [11, 11, 10],
                          "mrope_interleaved": True},
         tie_word_embeddings=False)
+
+
+def paper_qwen35_config() -> Qwen3_5Config:
+    """Qwen3.5-2B-shaped config: 24 decoder layers ((3 x Gated DeltaNet, 1 x gated full
+    attention) x 6) => 25 states of width 2048, head_dim 256, vocab 248320; vision tower of 24
+    blocks x 1024 with patch 16 + 2x2 merge (a 256x384 frame -> 16x24 patches -> 8x12 = 96 tokens).
+    Untied LM head: with it the count is 2.722B, the appendix's 2.72B (tied would be 2.213B)."""
+    from transformers import Qwen3_5Config
+
     vision = dict(depth=24, hidden_size=1024, intermediate_size=4096, num_heads=16,
                   out_hidden_size=2048, patch_size=16, spatial_merge_size=2,
                   temporal_patch_size=2, num_position_embeddings=2304)
-    return Qwen3_5Config(text_config=text, vision_config=vision, tie_word_embeddings=False)
+    return Qwen3_5Config(text_config=_paper_text(), vision_config=vision, tie_word_embeddings=False)
 
 
 PAPER_VLM_PARAMS = 2.72e9  # appendix table: "the frozen Qwen3.5-2B VLM (2.72 B parameters)"
@@ -77,12 +89,13 @@ SPECIAL_TOKENS = (PAD, IM_START, IM_END, VISION_START, VISION_END, IMAGE_PAD, VI
 TINY_VOCAB = 512  # embedding rows; the trained BPE has at most this many tokens
 
 
-def tiny_qwen35_config(vocab_size: int = TINY_VOCAB) -> Qwen3_5Config:
-    """A ~0.5M-parameter Qwen3.5: 4 decoder layers (3 Gated DeltaNet + 1 full attention, the
-    real 3:1 pattern) => 5 hidden states of width 64; vision patch 16 + 2x2 merge as in the real
-    model, so a 256x384 frame gives 96 vision tokens here too."""
-    ids = {t: i for i, t in enumerate(SPECIAL_TOKENS)}  # fixed by train_tiny_tokenizer
-    text = dict(
+_TINY_IDS = {t: i for i, t in enumerate(SPECIAL_TOKENS)}  # fixed by train_tiny_tokenizer
+
+
+def _tiny_text(vocab_size: int = TINY_VOCAB) -> dict[str, Any]:
+    """The tiny model's text stack (tiny_qwen35_config's text_config), as plain Python."""
+    ids = _TINY_IDS
+    return dict(
         vocab_size=vocab_size, hidden_size=64, intermediate_size=128, num_hidden_layers=4,
         layer_types=["linear_attention"] * 3 + ["full_attention"],
         num_attention_heads=4, num_key_value_heads=2, head_dim=32,
@@ -92,11 +105,20 @@ def tiny_qwen35_config(vocab_size: int = TINY_VOCAB) -> Qwen3_5Config:
         rope_parameters={"rope_type": "default", "rope_theta": 10000.0, "partial_rotary_factor": 0.25,
                          "mrope_section": [2, 1, 1], "mrope_interleaved": True},
         tie_word_embeddings=False, pad_token_id=ids[PAD], eos_token_id=ids[IM_END])
+
+
+def tiny_qwen35_config(vocab_size: int = TINY_VOCAB) -> Qwen3_5Config:
+    """A ~0.5M-parameter Qwen3.5: 4 decoder layers (3 Gated DeltaNet + 1 full attention, the
+    real 3:1 pattern) => 5 hidden states of width 64; vision patch 16 + 2x2 merge as in the real
+    model, so a 256x384 frame gives 96 vision tokens here too."""
+    from transformers import Qwen3_5Config
+
+    ids = _TINY_IDS
     vision = dict(depth=2, hidden_size=64, intermediate_size=128, num_heads=2, out_hidden_size=64,
                   patch_size=16, spatial_merge_size=2, temporal_patch_size=2,
                   num_position_embeddings=64)
     return Qwen3_5Config(
-        text_config=text, vision_config=vision, tie_word_embeddings=False,
+        text_config=_tiny_text(vocab_size), vision_config=vision, tie_word_embeddings=False,
         image_token_id=ids[IMAGE_PAD], video_token_id=ids[VIDEO_PAD],
         vision_start_token_id=ids[VISION_START], vision_end_token_id=ids[VISION_END])
 
@@ -150,21 +172,22 @@ class VLMConfig:
         if self.path is not None:
             require(Path(self.path, "config.json").is_file(), o, "path",
                     "a local model directory with a config.json", self.path)
-        hf = vlm_config_for_meta(self)
-        text = getattr(hf, "text_config", hf)
-        n_states, width = text.num_hidden_layers + 1, text.hidden_size
+        text = _text_shape(self)
+        n_states, width = text["num_hidden_layers"] + 1, text["hidden_size"]
         for name, derived in (("num_states", n_states), ("hidden_size", width)):
             given = getattr(self, name)
             require(given is None or given == derived, o, name,
                     f"{derived} (from the model config at {self.path or self.backend})", given)
             object.__setattr__(self, name, derived)
         if self.backend == "text_encoder":  # [CLS] + window + [SEP] must fit BERT's positions
-            limit = hf.max_position_embeddings - 2
+            limit = text["max_position_embeddings"] - 2
             require(self.text_window <= limit, o, "text_window", f"<= {limit} for this encoder",
                     self.text_window)
 
     @property
     def torch_dtype(self) -> torch.dtype:
+        import torch
+
         return getattr(torch, self.dtype)
 
     def to_dict(self) -> dict[str, Any]:
@@ -186,13 +209,37 @@ class VLMConfig:
         return cls(**d)
 
 
-# ----------------------------------------------------------------------------- meta counting
+# ----------------------------------------------------------------------------- shapes and meta counting
+
+_SHAPE_KEYS = ("num_hidden_layers", "hidden_size", "max_position_embeddings")
+
+
+def _text_shape(cfg: VLMConfig) -> Mapping[str, Any]:
+    """The text stack's fields that size the SVP's gate (num_hidden_layers, hidden_size; BERT's
+    max_position_embeddings), without transformers: the layouts above, or `cfg.path`/config.json
+    read as JSON (a Qwen3.5 nests them under text_config). A config.json that leaves one to the
+    HF class's default is read through transformers instead (`vlm_config_for_meta`)."""
+    if cfg.path is not None:
+        data = json.loads(Path(cfg.path, "config.json").read_text())
+        text = data.get("text_config", data)
+        needed = _SHAPE_KEYS if cfg.backend == "text_encoder" else _SHAPE_KEYS[:2]
+        if all(isinstance(text.get(k), int) for k in needed):
+            return text
+        hf = vlm_config_for_meta(cfg)
+        return getattr(hf, "text_config", hf).to_dict()
+    if cfg.backend == "qwen3_5":
+        return _paper_text()
+    if cfg.backend == "tiny_qwen3_5":
+        return _tiny_text()
+    raise ConfigError("VLMConfig", "path", "a local model directory", cfg.path)
 
 
 def vlm_config_for_meta(cfg: VLMConfig) -> PretrainedConfig:
     """The HF config the backend would build: read from `cfg.path` when given, else the
     paper-shaped (qwen3_5) or tiny (tiny_qwen3_5) config built in code. Reads no weights."""
     if cfg.path is not None:
+        from transformers import AutoConfig
+
         return AutoConfig.from_pretrained(cfg.path, local_files_only=True)
     if cfg.backend == "qwen3_5":
         return paper_qwen35_config()
@@ -204,11 +251,12 @@ def vlm_config_for_meta(cfg: VLMConfig) -> PretrainedConfig:
 def count_vlm_params(cfg: VLMConfig) -> int:
     """Parameters of the full frozen model (vision tower, text stack, LM head), built on the
     meta device: no memory, no weights, no download."""
+    import torch
+    from transformers import AutoModel, Qwen3_5Config, Qwen3_5ForConditionalGeneration
+
     hf = vlm_config_for_meta(cfg)
     with torch.device("meta"):
         if isinstance(hf, Qwen3_5Config):
-            from transformers import Qwen3_5ForConditionalGeneration
-
             model = Qwen3_5ForConditionalGeneration(hf)
         else:
             model = AutoModel.from_config(hf)

@@ -24,7 +24,8 @@ import torch
 from geact_server.models.idm import IDM
 from geact_server.models.svp import SVP
 from geact_server.objectives.action_flow import action_fm_loss
-from geact_server.objectives.meanflow import MeanFlowConfig, meanflow_loss
+from geact_server.objectives.meanflow import meanflow_loss
+from geact_server.objectives.meanflow_config import MeanFlowConfig
 from geact_server.sampling import one_step
 from geact_server.validation import require
 

@@ -25,7 +25,8 @@ from torch import nn
 
 from geact_server.objectives.action_flow import action_fm_loss
 from geact_server.objectives.kaso import KasoBatch, KasoConfig, kaso_step
-from geact_server.objectives.meanflow import MeanFlowConfig, meanflow_loss, shift_time
+from geact_server.objectives.meanflow import meanflow_loss, shift_time
+from geact_server.objectives.meanflow_config import MeanFlowConfig
 
 
 def _per_sample(seeds: torch.Tensor, stream: int, fn: Callable[[torch.Generator], torch.Tensor]) -> torch.Tensor:

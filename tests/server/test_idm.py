@@ -2,7 +2,8 @@
 
 import torch
 
-from geact_server.models.idm import IDM, IDMConfig
+from geact_server.models.idm import IDM
+from geact_server.models.idm_config import IDMConfig
 from geact_server.objectives.action_flow import SPARSE_WEIGHT, action_fm_loss, sample_actions
 
 TINY = IDMConfig(latent_channels=8, width=32, heads=2, blocks=2, freq_dim=16)

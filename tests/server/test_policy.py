@@ -121,6 +121,19 @@ def test_partial_policy_loads_only_its_components(policy, tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(policy.svp.state_dict().values(), svp_only.svp.state_dict().values()))
 
 
+def test_loading_a_checkpoint_builds_no_random_weights(policy, tmp_path):
+    """The stored components are built on the meta device, where their `initialize_weights` sets
+    nothing, and then take the loaded tensors: loading draws nothing from the global generator."""
+    policy.save(tmp_path / "ckpt")
+    before = torch.get_rng_state()
+    loaded = Policy.from_checkpoint(tmp_path / "ckpt", components=("coae", "svp", "idm"))
+    assert torch.equal(torch.get_rng_state(), before)
+    assert not any(t.is_meta for t in [*loaded.parameters(), *loaded.buffers()])
+    for name in ("coae", "svp", "idm"):
+        a, b = getattr(policy, name).state_dict(), getattr(loaded, name).state_dict()
+        assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_corrupt_checkpoint_is_rejected(policy, tmp_path):
     d = policy.save(tmp_path / "ckpt")
     with open(d / "svp.safetensors", "r+b") as f:

@@ -1,4 +1,8 @@
-"""Every preset builds (paper on the meta device) with the paper's sizes; schedule values (eq. 6)."""
+"""Every preset builds (paper on the meta device) with the paper's sizes; schedule values (eq. 6);
+importing the presets stays light."""
+
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -32,6 +36,17 @@ def test_paper_sizes_match_the_appendix_table():
     assert s["idm"]["blocks"] == 28 and s["idm"]["width"] == 1152
     assert s["coae"]["latent_shape"] == [512, 4, 6]
     assert s["vlm"]["states"] == 25 and s["vlm"]["layers"] == 24
+
+
+def test_import_presets_loads_no_torch_transformers_or_diffusers():
+    """Configs live in config-only modules (models/*_config.py, objectives/meanflow_config.py) and
+    vlm_configs imports torch/transformers inside functions: reading a preset costs none of them.
+    A subprocess, so this test process's own imports do not count."""
+    code = ("import sys, geact_server.presets as p; p.get_preset('sim'); p.PolicyConfig.from_dict(p.get_preset("
+            "'debug').to_dict()); print(sorted(m for m in ('torch', 'transformers', 'diffusers') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout
 
 
 def test_wrong_preset_suggests_closest():

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from geact_server.bench import synthetic_observation
-from geact_server.models.idm import IDM, IDMConfig
+from geact_server.models.idm import IDM
+from geact_server.models.idm_config import IDMConfig
 from geact_server.objectives.action_flow import sample_actions
 from geact_server.policy import Policy
 from geact_server.runtime import RUNTIMES, GroundingCache, RuntimeOptions, get_runtime

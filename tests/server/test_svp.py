@@ -7,8 +7,10 @@ import torch
 from torch.func import jvp
 
 from geact_server.models.attention import jvp_safe_attention
-from geact_server.models.svp import SVP, SVPConfig
-from geact_server.objectives.meanflow import MeanFlowConfig, conditional_path, meanflow_loss, sample_times, shift_time
+from geact_server.models.svp import SVP
+from geact_server.models.svp_config import SVPConfig
+from geact_server.objectives.meanflow import conditional_path, meanflow_loss, sample_times, shift_time
+from geact_server.objectives.meanflow_config import MeanFlowConfig
 from geact_server.presets import get_preset
 from geact_server.sampling import euler_v, one_step
 from geact_server.validation import ConfigError
