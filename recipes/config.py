@@ -90,9 +90,9 @@ RECIPES.register("quick", RecipeConfig(
 RECIPES.register("continue", RecipeConfig(
     name="continue", preset="sim", tasks=PICK_TASKS, episodes=120, init="checkpoints/sim",
     coae=StageRun(steps=1, batch=1, lr=1e-4, warmup=0),  # unused: the CoAE comes from `init`
-    svp=StageRun(steps=2400, batch=8, lr=3e-4, warmup=50),
-    idm=StageRun(steps=8000, batch=16, lr=3e-4, warmup=100),
-    cotrain=StageRun(steps=150, batch=8, lr=1e-4, warmup=10),
+    svp=StageRun(steps=1000, batch=8, lr=3e-4, warmup=50),
+    idm=StageRun(steps=6000, batch=16, lr=3e-4, warmup=100),
+    cotrain=StageRun(steps=100, batch=8, lr=1e-4, warmup=10),
 ))
 # The test suite's: every step of the real recipe on tiny models and two short episodes, in seconds.
 RECIPES.register("debug", RecipeConfig(
