@@ -210,3 +210,18 @@ def test_pydantic_lets_validation_failure_through() -> None:
     with pytest.raises(ValidationFailure) as info:
         ActionChunk(actions=np.zeros((52, 14)), sparse_actions=np.zeros((2, 14)), timing_ms={"total": 1}, model=3)
     assert info.value.field == "model" and info.value.envelope.received == "3"
+
+
+@pytest.mark.parametrize("protocol", ["geact.v0", None, np.array(["geact.v1"]), np.array(["geact.v1", "x"])],
+                         ids=["older", "none", "array-of-one", "array"])
+def test_every_protocol_field_is_one_check(protocol: Any) -> None:
+    # Metadata and ActionChunk once each had a copy: one accepted a one-element array (numpy's
+    # elementwise != is falsy), both answered a longer one with numpy's "truth value ... ambiguous".
+    chunk = dict(actions=np.zeros((52, 14)), sparse_actions=np.zeros((2, 14)), timing_ms={"total": 1.0}, model="m")
+    for build in (lambda: Metadata.from_wire({**Metadata.default(model="m").to_wire(), "protocol": protocol}),
+                  lambda: ActionChunk(**chunk, protocol=protocol)):
+        with pytest.raises(ValidationFailure) as info:
+            build()
+        env = info.value.envelope
+        assert env.code is gp.ErrorCode.PROTOCOL_MISMATCH and env.field == "protocol", env
+        assert env.expected == "'geact.v1'", env

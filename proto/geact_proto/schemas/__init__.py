@@ -1,4 +1,5 @@
-"""Wire schemas for every hop (docs/design.md section 1); the mechanism lives in `_base.WireModel`."""
+"""Wire schemas for every hop (docs/design.md section 1); the mechanism lives in `_base.WireModel`, the
+field types (each carrying its check) in `_types`."""
 
 from geact_proto.schemas._base import WireModel, WirePart, is_error_reply, new_request_id, raise_if_error
 from geact_proto.schemas.action import ActionChunk

@@ -74,8 +74,9 @@ def match_shape(arr: np.ndarray, field: str, pattern: Pattern, *, kind: str,
 
 
 def require_array(x: Any, field: str, *, kind: str, pattern: Pattern,
-                  bound: dict[str, int] | None = None) -> np.ndarray:
-    """An ndarray of dtype `kind` ("uint8", "bool" or "float" = any wire float incl. bfloat16)."""
+                  bound: dict[str, int] | None = None, finite: bool = False) -> np.ndarray:
+    """An ndarray of dtype `kind` ("uint8", "bool" or "float" = any wire float incl. bfloat16);
+    `finite` also rejects NaN/inf (require_finite)."""
     if isinstance(x, np.ndarray):
         ok = is_float_dtype(x.dtype) if kind == "float" else dtype_name(x.dtype) == kind
     else:
@@ -83,7 +84,7 @@ def require_array(x: Any, field: str, *, kind: str, pattern: Pattern,
     if not ok:
         raise ValidationFailure(field, f"{kind} array of shape {_pattern_text(pattern, bound or {})}", describe(x))
     match_shape(x, field, pattern, kind=kind, bound=bound)
-    return x
+    return require_finite(x, field) if finite else x
 
 
 def _is_number(v: Any) -> bool:

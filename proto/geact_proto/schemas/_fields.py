@@ -1,4 +1,4 @@
-"""Field checks used by more than one message (instruction, proprio state, timings, seed)."""
+"""Field checks used by more than one message (protocol, instruction, proprio state, timings, seed)."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ from typing import Any, Mapping, Union
 
 import numpy as np
 
-from geact_proto.constants import MAX_ACTION_DIM, MAX_INSTRUCTION_CHARS
+from geact_proto.constants import MAX_ACTION_DIM, MAX_INSTRUCTION_CHARS, PROTOCOL_VERSION
 from geact_proto.embodiments import Embodiment
-from geact_proto.errors import ValidationFailure
+from geact_proto.errors import ErrorCode, ValidationFailure
 from geact_proto.schemas._arrays import (
     describe,
     float32_array,
@@ -19,6 +19,14 @@ from geact_proto.schemas._arrays import (
 
 INSTRUCTION_EXPECTED = f"a non-empty instruction of at most {MAX_INSTRUCTION_CHARS} characters"
 SEED_MAX = 2**64 - 1  # torch.Generator.manual_seed accepts [0, 2**64)
+
+
+def check_protocol(v: Any, field: str = "protocol") -> str:
+    """A peer checks this first: every other field may mean something else in another version.
+    Its own code (PROTOCOL_MISMATCH, HTTP 400) tells "upgrade one side" apart from a bad field."""
+    if not isinstance(v, str) or v != PROTOCOL_VERSION:  # isinstance: an array's != is elementwise
+        raise ValidationFailure(field, repr(PROTOCOL_VERSION), describe(v), code=ErrorCode.PROTOCOL_MISMATCH)
+    return PROTOCOL_VERSION
 
 
 def check_instruction(v: Any, field: str = "instruction") -> str:

@@ -6,75 +6,36 @@ must never apply a chunk shaped for another embodiment, hence `validate_for` on 
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Annotated, Any, Optional
 
 import numpy as np
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, model_validator
 
 from geact_proto.constants import DENSE_ACTIONS, DT, EXECUTE_N, PROTOCOL_VERSION, SPARSE_ACTIONS
 from geact_proto.embodiments import get_embodiment
-from geact_proto.errors import ErrorCode, ValidationFailure
-from geact_proto.keys import check_robot_id
+from geact_proto.errors import ValidationFailure
 from geact_proto.schemas._arrays import describe, require_positive_finite
 from geact_proto.schemas._base import WireModel, new_request_id, raise_if_error
-from geact_proto.schemas._fields import Frame, check_frames, check_timings, coerce_actions
+from geact_proto.schemas._types import ChunkActions, Frames, Protocol, RobotId, Timings, checked
+
+
+def _check_execute_n(v: Any, field: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 1 <= v <= DENSE_ACTIONS:
+        raise ValidationFailure(field, f"an integer in [1, {DENSE_ACTIONS}]", describe(v))
+    return int(v)
 
 
 class ActionChunk(WireModel):
-    actions: np.ndarray  # float32 [52, dof]
-    sparse_actions: np.ndarray  # float32 [2, dof]
-    execute_n: int = EXECUTE_N
-    dt: float = DT
+    actions: ChunkActions  # float32 [52, dof]
+    sparse_actions: ChunkActions  # float32 [2, dof]
+    execute_n: Annotated[int, checked(_check_execute_n)] = EXECUTE_N
+    dt: Annotated[float, checked(require_positive_finite)] = DT
     chunk_id: str = Field(default_factory=new_request_id)
-    timing_ms: dict[str, float]  # per stage, plus "total"
+    timing_ms: Timings  # per stage, plus "total"
     model: str
-    protocol: str = PROTOCOL_VERSION
-    robot_id: Optional[str] = None
-    future_frames: Optional[dict[str, list[Frame]]] = None  # view -> predicted frames, if asked
-
-    @field_validator("actions", mode="before")
-    @classmethod
-    def _actions(cls, v: Any) -> np.ndarray:
-        return coerce_actions(v, "actions", rows=None)
-
-    @field_validator("sparse_actions", mode="before")
-    @classmethod
-    def _sparse(cls, v: Any) -> np.ndarray:
-        return coerce_actions(v, "sparse_actions", rows=None)
-
-    @field_validator("execute_n", mode="before")
-    @classmethod
-    def _execute_n(cls, v: Any) -> int:
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 1 <= v <= DENSE_ACTIONS:
-            raise ValidationFailure("execute_n", f"an integer in [1, {DENSE_ACTIONS}]", describe(v))
-        return int(v)
-
-    @field_validator("dt", mode="before")
-    @classmethod
-    def _dt(cls, v: Any) -> float:
-        return require_positive_finite(v, "dt")
-
-    @field_validator("timing_ms", mode="before")
-    @classmethod
-    def _timing(cls, v: Any) -> dict[str, float]:
-        return check_timings(v, require_total=True)
-
-    @field_validator("protocol", mode="before")
-    @classmethod
-    def _protocol(cls, v: Any) -> str:
-        if v != PROTOCOL_VERSION:
-            raise ValidationFailure("protocol", repr(PROTOCOL_VERSION), describe(v), code=ErrorCode.PROTOCOL_MISMATCH)
-        return v
-
-    @field_validator("robot_id", mode="before")
-    @classmethod
-    def _robot_id(cls, v: Any) -> Optional[str]:
-        return None if v is None else check_robot_id(v)
-
-    @field_validator("future_frames", mode="before")
-    @classmethod
-    def _frames(cls, v: Any) -> Optional[dict[str, list[Frame]]]:
-        return None if v is None else check_frames(v, "future_frames")
+    protocol: Protocol = PROTOCOL_VERSION
+    robot_id: Optional[RobotId] = None
+    future_frames: Optional[Frames] = None  # view -> predicted frames, if asked
 
     @model_validator(mode="after")
     def _consistent(self) -> "ActionChunk":

@@ -9,44 +9,25 @@ frames".
 
 from __future__ import annotations
 
-from typing import Any, Optional
-
-from pydantic import field_validator
+from typing import Annotated, Any, Optional
 
 from geact_proto.errors import ValidationFailure
-from geact_proto.keys import check_robot_id
 from geact_proto.schemas._arrays import describe
 from geact_proto.schemas._base import WireModel, raise_if_error
-from geact_proto.schemas._fields import Frame, check_frames, check_timings
+from geact_proto.schemas._types import Frames, RobotId, Timings, checked
+
+
+def _check_chunk_id(v: Any, field: str) -> str:
+    if not isinstance(v, str) or not 1 <= len(v) <= 64:
+        raise ValidationFailure(field, "a chunk id of 1 to 64 characters", describe(v))
+    return v
 
 
 class PredictedFrames(WireModel):
-    chunk_id: str  # the ActionChunk these frames were imagined for
-    frames: dict[str, list[Frame]]  # view -> the 6 predicted frames, in time order
-    timing_ms: dict[str, float]  # "decode" (the worker's compute) and "total" (since the request arrived)
-    robot_id: Optional[str] = None
-
-    @field_validator("chunk_id", mode="before")
-    @classmethod
-    def _chunk_id(cls, v: Any) -> str:
-        if not isinstance(v, str) or not 1 <= len(v) <= 64:
-            raise ValidationFailure("chunk_id", "a chunk id of 1 to 64 characters", describe(v))
-        return v
-
-    @field_validator("frames", mode="before")
-    @classmethod
-    def _frames(cls, v: Any) -> dict[str, list[Frame]]:
-        return check_frames(v, "frames")
-
-    @field_validator("timing_ms", mode="before")
-    @classmethod
-    def _timing(cls, v: Any) -> dict[str, float]:
-        return check_timings(v, require_total=True)
-
-    @field_validator("robot_id", mode="before")
-    @classmethod
-    def _robot_id(cls, v: Any) -> Optional[str]:
-        return None if v is None else check_robot_id(v)
+    chunk_id: Annotated[str, checked(_check_chunk_id)]  # the ActionChunk these frames were imagined for
+    frames: Frames  # view -> the 6 predicted frames, in time order
+    timing_ms: Timings  # "decode" (the worker's compute) and "total" (since the request arrived)
+    robot_id: Optional[RobotId] = None
 
     def to_json_dict(self) -> dict[str, Any]:
         """JSON-ready only when every frame is already an encoded string (the gateway's job)."""

@@ -13,46 +13,49 @@ time apart from transport time (docs/design.md section 5.8).
 
 from __future__ import annotations
 
-from typing import Any, Optional
-
 import numpy as np
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, model_validator
 
-from geact_proto.constants import DENSE_ACTIONS, PREDICTED_FRAMES, SPARSE_ACTIONS
+from geact_proto.constants import PREDICTED_FRAMES, SPARSE_ACTIONS
 from geact_proto.embodiments import Embodiment, get_embodiment
 from geact_proto.errors import ValidationFailure
-from geact_proto.schemas._arrays import describe, match_shape, require_array, require_finite
-from geact_proto.schemas._base import WireModel, check_request_id, new_request_id
-from geact_proto.schemas._fields import (
-    check_instruction,
-    check_seed,
-    check_state_dof,
-    check_timings,
-    coerce_actions,
-    coerce_state,
+from geact_proto.schemas._arrays import describe, match_shape
+from geact_proto.schemas._base import WireModel, new_request_id
+from geact_proto.schemas._fields import check_state_dof
+from geact_proto.schemas._types import (
+    Array,
+    DenseActions,
+    EmbodimentName,
+    Instruction,
+    RequestId,
+    Seed,
+    SparseActions,
+    StageTimings,
+    State,
 )
 
 LATENT = ("V", 1, "N", "C")
 FUTURE = ("V", PREDICTED_FRAMES, "N", "C")
 HIDDEN = ("L+1", "S", "d")
 
+Image = Array("uint8", ("H", "W", 3))
+Images = Array("uint8", ("V", "H", "W", 3))  # in view-slot order
+DecodedFrames = Array("uint8", (..., "H", "W", 3))
+Latents = Array("float", LATENT)  # the conditioning frame of each view
+Future = Array("float", FUTURE)  # 4 dense + 2 sparse predicted frames (eq. 6)
+FiniteLatents = Array("float", LATENT, finite=True)  # the IDM's inputs (IdmRequest says why)
+FiniteFuture = Array("float", FUTURE, finite=True)
+AnyLatents = Array("float", (..., "N", "C"))
+Hidden = Array("float", HIDDEN)  # any float dtype (bf16 saves half the bytes)
+TokenMask = Array("bool", ("S",))  # True on real text-span tokens
+
 
 class StageRequest(WireModel):
-    request_id: str = Field(default_factory=new_request_id)
-
-    @field_validator("request_id", mode="before")
-    @classmethod
-    def _request_id(cls, v: Any) -> str:
-        return check_request_id(v)
+    request_id: RequestId = Field(default_factory=new_request_id)
 
 
 class StageResult(WireModel):
-    timing_ms: dict[str, float] = Field(default_factory=dict)
-
-    @field_validator("timing_ms", mode="before")
-    @classmethod
-    def _timing(cls, v: Any) -> dict[str, float]:
-        return check_timings(v, require_total=False)
+    timing_ms: StageTimings = Field(default_factory=dict)
 
 
 def _check_states_mask(states: np.ndarray, mask: np.ndarray) -> None:
@@ -63,33 +66,13 @@ def _check_states_mask(states: np.ndarray, mask: np.ndarray) -> None:
 # --------------------------------------------------------------------------- grounding
 
 class GroundingRequest(StageRequest):
-    instruction: str
-    image: np.ndarray  # uint8 [H, W, 3], the embodiment's head view
-
-    @field_validator("instruction", mode="before")
-    @classmethod
-    def _instruction(cls, v: Any) -> str:
-        return check_instruction(v)
-
-    @field_validator("image", mode="before")
-    @classmethod
-    def _image(cls, v: Any) -> np.ndarray:
-        return require_array(v, "image", kind="uint8", pattern=("H", "W", 3))
+    instruction: Instruction
+    image: Image  # the embodiment's head view
 
 
 class GroundingResult(StageResult):
-    states: np.ndarray  # [L+1, S, d] any float dtype (bf16 saves half the bytes)
-    mask: np.ndarray  # bool [S]: True on real text-span tokens
-
-    @field_validator("states", mode="before")
-    @classmethod
-    def _states(cls, v: Any) -> np.ndarray:
-        return require_array(v, "states", kind="float", pattern=HIDDEN)
-
-    @field_validator("mask", mode="before")
-    @classmethod
-    def _mask(cls, v: Any) -> np.ndarray:
-        return require_array(v, "mask", kind="bool", pattern=("S",))
+    states: Hidden  # [L+1, S, d]
+    mask: TokenMask  # [S]
 
     @model_validator(mode="after")
     def _consistent(self) -> "GroundingResult":
@@ -100,68 +83,28 @@ class GroundingResult(StageResult):
 # --------------------------------------------------------------------------- encode / decode
 
 class EncodeRequest(StageRequest):
-    images: np.ndarray  # uint8 [V, H, W, 3] in view-slot order
-
-    @field_validator("images", mode="before")
-    @classmethod
-    def _images(cls, v: Any) -> np.ndarray:
-        return require_array(v, "images", kind="uint8", pattern=("V", "H", "W", 3))
+    images: Images  # uint8 [V, H, W, 3]
 
 
 class EncodeResult(StageResult):
-    latents: np.ndarray  # [V, 1, N, C]: the conditioning frame of each view
-
-    @field_validator("latents", mode="before")
-    @classmethod
-    def _latents(cls, v: Any) -> np.ndarray:
-        return require_array(v, "latents", kind="float", pattern=LATENT)
+    latents: Latents  # [V, 1, N, C]
 
 
 class DecodeRequest(StageRequest):
-    latents: np.ndarray  # [..., N, C]
-
-    @field_validator("latents", mode="before")
-    @classmethod
-    def _latents(cls, v: Any) -> np.ndarray:
-        return require_array(v, "latents", kind="float", pattern=(..., "N", "C"))
+    latents: AnyLatents  # [..., N, C]
 
 
 class DecodeResult(StageResult):
-    frames: np.ndarray  # uint8 [..., H, W, 3]
-
-    @field_validator("frames", mode="before")
-    @classmethod
-    def _frames(cls, v: Any) -> np.ndarray:
-        return require_array(v, "frames", kind="uint8", pattern=(..., "H", "W", 3))
+    frames: DecodedFrames  # uint8 [..., H, W, 3]
 
 
 # --------------------------------------------------------------------------- plan (SVP)
 
 class PlanRequest(StageRequest):
-    latents: np.ndarray  # [V, 1, N, C]
-    states: np.ndarray  # [L+1, S, d]
-    mask: np.ndarray  # bool [S]
-    seed: Optional[int] = None  # fixes the one-step noise, for reproducible plans
-
-    @field_validator("latents", mode="before")
-    @classmethod
-    def _latents(cls, v: Any) -> np.ndarray:
-        return require_array(v, "latents", kind="float", pattern=LATENT)
-
-    @field_validator("states", mode="before")
-    @classmethod
-    def _states(cls, v: Any) -> np.ndarray:
-        return require_array(v, "states", kind="float", pattern=HIDDEN)
-
-    @field_validator("mask", mode="before")
-    @classmethod
-    def _mask(cls, v: Any) -> np.ndarray:
-        return require_array(v, "mask", kind="bool", pattern=("S",))
-
-    @field_validator("seed", mode="before")
-    @classmethod
-    def _seed(cls, v: Any) -> Optional[int]:
-        return check_seed(v)
+    latents: Latents  # [V, 1, N, C]
+    states: Hidden  # [L+1, S, d]
+    mask: TokenMask  # [S]
+    seed: Seed = None  # fixes the one-step noise, for reproducible plans
 
     @model_validator(mode="after")
     def _consistent(self) -> "PlanRequest":
@@ -170,12 +113,7 @@ class PlanRequest(StageRequest):
 
 
 class PlanResult(StageResult):
-    future: np.ndarray  # [V, 6, N, C]: 4 dense + 2 sparse predicted frames (eq. 6)
-
-    @field_validator("future", mode="before")
-    @classmethod
-    def _future(cls, v: Any) -> np.ndarray:
-        return require_array(v, "future", kind="float", pattern=FUTURE)
+    future: Future  # [V, 6, N, C]
 
 
 # --------------------------------------------------------------------------- IDM
@@ -185,30 +123,10 @@ class IdmRequest(StageRequest):
     checked for NaN, so a NaN latent would otherwise surface as an error about `actions`, a
     field the caller never sent. The check costs microseconds at these sizes."""
 
-    embodiment: str
-    latents: np.ndarray  # [V, 1, N, C]
-    future: np.ndarray  # [V, 6, N, C]
-    state: np.ndarray  # float32 [dof], unpadded; the worker pads to 32
-
-    @field_validator("embodiment", mode="before")
-    @classmethod
-    def _embodiment(cls, v: Any) -> str:
-        return get_embodiment(v).name
-
-    @field_validator("latents", mode="before")
-    @classmethod
-    def _latents(cls, v: Any) -> np.ndarray:
-        return require_finite(require_array(v, "latents", kind="float", pattern=LATENT), "latents")
-
-    @field_validator("future", mode="before")
-    @classmethod
-    def _future(cls, v: Any) -> np.ndarray:
-        return require_finite(require_array(v, "future", kind="float", pattern=FUTURE), "future")
-
-    @field_validator("state", mode="before")
-    @classmethod
-    def _state(cls, v: Any) -> np.ndarray:
-        return coerce_state(v)
+    embodiment: EmbodimentName
+    latents: FiniteLatents  # [V, 1, N, C]
+    future: FiniteFuture  # [V, 6, N, C]
+    state: State  # float32 [dof], unpadded; the worker pads to 32
 
     @model_validator(mode="after")
     def _consistent(self) -> "IdmRequest":
@@ -225,18 +143,8 @@ class IdmRequest(StageRequest):
 
 
 class IdmResult(StageResult):
-    actions: np.ndarray  # float32 [52, dof], unpadded joint-space targets
-    sparse_actions: np.ndarray  # float32 [2, dof]
-
-    @field_validator("actions", mode="before")
-    @classmethod
-    def _dense(cls, v: Any) -> np.ndarray:
-        return coerce_actions(v, "actions", rows=DENSE_ACTIONS)
-
-    @field_validator("sparse_actions", mode="before")
-    @classmethod
-    def _sparse(cls, v: Any) -> np.ndarray:
-        return coerce_actions(v, "sparse_actions", rows=SPARSE_ACTIONS)
+    actions: DenseActions  # float32 [52, dof], unpadded joint-space targets
+    sparse_actions: SparseActions  # float32 [2, dof]
 
     @model_validator(mode="after")
     def _same_dof(self) -> "IdmResult":

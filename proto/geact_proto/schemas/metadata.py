@@ -6,14 +6,11 @@ templates so a robot can switch to pub/sub delivery without configuration.
 
 from __future__ import annotations
 
-from pydantic import field_validator
-
 from geact_proto.constants import DENSE_ACTIONS, DT, EXECUTE_N, IMAGE_SIZE, PROTOCOL_VERSION, SPARSE_ACTIONS
 from geact_proto.embodiments import EMBODIMENT_REGISTRY
-from geact_proto.errors import ErrorCode, ValidationFailure
 from geact_proto.keys import ACTION_KEY_TEMPLATE, FUTURES_KEY_TEMPLATE, OBSERVATION_KEY_TEMPLATE
-from geact_proto.schemas._arrays import describe
 from geact_proto.schemas._base import WireModel, WirePart
+from geact_proto.schemas._types import Protocol
 
 
 class EmbodimentInfo(WirePart):
@@ -31,7 +28,7 @@ class ChunkInfo(WirePart):
 class Metadata(WireModel):
     """All fields are plain values, so `to_wire()` is also the JSON body."""
 
-    protocol: str
+    protocol: Protocol  # a client checks this first (_fields.check_protocol)
     embodiments: dict[str, EmbodimentInfo]
     image_size: tuple[int, int]  # (H, W)
     chunk: ChunkInfo
@@ -39,14 +36,6 @@ class Metadata(WireModel):
     observation_key: str
     model: str
     futures_key: str = FUTURES_KEY_TEMPLATE  # predicted frames of chunks asked with return_future
-
-    @field_validator("protocol", mode="before")
-    @classmethod
-    def _protocol(cls, v: object) -> str:
-        # A client checks this first: everything else may mean something else in another version.
-        if v != PROTOCOL_VERSION:
-            raise ValidationFailure("protocol", repr(PROTOCOL_VERSION), describe(v), code=ErrorCode.PROTOCOL_MISMATCH)
-        return PROTOCOL_VERSION
 
     @classmethod
     def default(cls, *, model: str, action_key: str = ACTION_KEY_TEMPLATE,

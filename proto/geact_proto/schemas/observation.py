@@ -7,55 +7,35 @@ a worker as a shape error with no field name.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
-from pydantic import field_validator, model_validator
+from pydantic import model_validator
 
 from geact_proto.constants import IMAGE_SIZE
 from geact_proto.embodiments import Embodiment, get_embodiment
 from geact_proto.errors import ValidationFailure
-from geact_proto.keys import check_robot_id
 from geact_proto.schemas._arrays import describe, require_array
 from geact_proto.schemas._base import WireModel
-from geact_proto.schemas._fields import check_instruction, check_state_dof, coerce_state
+from geact_proto.schemas._fields import check_state_dof
+from geact_proto.schemas._types import EmbodimentName, Instruction, RobotId, State, checked
 
 IMAGE_SHAPE = (*IMAGE_SIZE, 3)
 
 
+def _check_images(v: Any, field: str) -> dict[str, np.ndarray]:
+    if not isinstance(v, dict) or not all(isinstance(k, str) for k in v):
+        raise ValidationFailure(field, "a map of view name to uint8 image", describe(v))
+    return {k: require_array(img, f"{field}.{k}", kind="uint8", pattern=IMAGE_SHAPE) for k, img in v.items()}
+
+
 class Observation(WireModel):
-    embodiment: str
-    instruction: str
-    images: dict[str, np.ndarray]  # view -> uint8 [256, 384, 3], reordered to the embodiment's slots
-    state: np.ndarray  # float32 [dof], unpadded
-    robot_id: str = "default"
-
-    @field_validator("embodiment", mode="before")
-    @classmethod
-    def _embodiment(cls, v: Any) -> str:
-        return get_embodiment(v).name
-
-    @field_validator("instruction", mode="before")
-    @classmethod
-    def _instruction(cls, v: Any) -> str:
-        return check_instruction(v)
-
-    @field_validator("images", mode="before")
-    @classmethod
-    def _images(cls, v: Any) -> dict[str, np.ndarray]:
-        if not isinstance(v, dict) or not all(isinstance(k, str) for k in v):
-            raise ValidationFailure("images", "a map of view name to uint8 image", describe(v))
-        return {k: require_array(img, f"images.{k}", kind="uint8", pattern=IMAGE_SHAPE) for k, img in v.items()}
-
-    @field_validator("state", mode="before")
-    @classmethod
-    def _state(cls, v: Any) -> np.ndarray:
-        return coerce_state(v)
-
-    @field_validator("robot_id", mode="before")
-    @classmethod
-    def _robot_id(cls, v: Any) -> str:
-        return check_robot_id(v)
+    embodiment: EmbodimentName
+    instruction: Instruction
+    # view -> uint8 [256, 384, 3], reordered to the embodiment's slots
+    images: Annotated[dict[str, np.ndarray], checked(_check_images)]
+    state: State  # float32 [dof], unpadded
+    robot_id: RobotId = "default"
 
     @model_validator(mode="after")
     def _fits_embodiment(self) -> "Observation":
