@@ -1,5 +1,6 @@
-"""`geact serve | worker | gateway`: plain functions with typer.Option defaults, plus
-`register(app)` so geact_cli can add them to the main `geact` app.
+"""`geact serve | worker | gateway`: `serve`'s options are ServeSettings' fields (generated, as
+`geact train`'s are TrainConfig's: geact_server/dataclass_cli.py); `worker` and `gateway` are plain
+functions with typer.Option defaults. `register(app)` adds them to the main `geact` app.
 
 Run standalone with `python -m services.cli ...` (the launcher starts its children that way).
 """
@@ -16,6 +17,9 @@ import typer
 
 from geact_proto import WORKER_STAGES
 from geact_proto.zconfig import DEFAULT_ENDPOINT
+
+from geact_server.dataclass_cli import typer_command
+from services.launcher import ServeSettings
 
 KINDS = list(WORKER_STAGES)
 
@@ -64,43 +68,12 @@ def _logging(level: str) -> None:
     logging.basicConfig(level=level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
-def serve(
-    preset: Optional[str] = typer.Option(None, help="preset with RANDOM weights (debug, small, sim, paper)"),
-    checkpoint: Optional[Path] = typer.Option(None, help="checkpoint directory, or a training run's folder (its "
-                                                         "latest checkpoint); default: the shipped checkpoints/sim"),
-    http_host: str = typer.Option("127.0.0.1", help="HTTP bind address (loopback by default)"),
-    http_port: int = typer.Option(8000, help="HTTP port"),
-    zenoh_listen: str = typer.Option(DEFAULT_ENDPOINT, help="Zenoh endpoint the gateway listens on"),
-    replicas: str = typer.Option("", help="replicas per worker kind, e.g. svp=2,idm=2"),
-    torch_threads: int = typer.Option(1, min=1, help="torch threads per worker process"),
-    runtime: str = typer.Option("default", help="how workers run the model: eager, default (IDM K/V cache, "
-                                                "grounding cache), compiled (torch.compile; ~1-2 min to start)"),
-    max_batch: int = typer.Option(8, min=1, help="dynamic batching: most requests per model call"),
-    max_wait_ms: float = typer.Option(1.0, min=0, help="dynamic batching: hold a lone request this long"),
-    stage_timeout: float = typer.Option(10.0, min=0.1, help="seconds per stage hop before 503"),
-    ready_timeout: float = typer.Option(180.0, help="seconds to wait for /readyz"),
-    state_file: Optional[str] = typer.Option(None, help="write the children's pids here (JSON)"),
-    openpi_port: Optional[int] = typer.Option(None, min=0, max=65535,
-                                              help="also serve openpi clients (websocket) on this port; "
-                                                   "off unless given"),
-    worker_metrics_port: Optional[int] = typer.Option(None, min=1, max=65535,
-                                                      help="workers serve Prometheus metrics on this port and the "
-                                                           "next ones, one each (printed); off unless given"),
-) -> None:
+def serve(**values) -> None:
     """Start the gateway and every worker as separate processes; stop them all on Ctrl-C/SIGTERM."""
-    from services.launcher import ServeSettings, parse_replicas, run_stack
+    from services.launcher import run_stack
 
-    preset, ckpt = _source(preset, checkpoint)
-    try:
-        reps = parse_replicas(replicas)
-    except ValueError as e:
-        raise typer.BadParameter(str(e), param_hint="--replicas") from None
-    rc = run_stack(ServeSettings(
-        preset=preset, checkpoint=ckpt, http_host=http_host, http_port=http_port, zenoh_listen=zenoh_listen,
-        replicas=reps, torch_threads=torch_threads, runtime=_runtime(runtime), max_batch=max_batch,
-        max_wait_ms=max_wait_ms,
-        stage_timeout_s=stage_timeout, ready_timeout_s=ready_timeout, state_file=state_file,
-        openpi_port=openpi_port, worker_metrics_port=worker_metrics_port))
+    preset, ckpt = _source(values.pop("preset"), values.pop("checkpoint"))
+    rc = run_stack(ServeSettings(preset=preset, checkpoint=ckpt, **{**values, "runtime": _runtime(values["runtime"])}))
     # Every child is reaped by now; interpreter teardown (torch, imported for the preset check)
     # took 1.5 s on an idle machine and 15 s on a loaded one, long after the stack was gone.
     sys.stdout.flush()
@@ -198,7 +171,7 @@ def gateway(
 
 
 def register(app: typer.Typer) -> None:
-    app.command("serve")(serve)
+    typer_command(app, ServeSettings, serve)  # its options are ServeSettings' fields
     app.command("worker")(worker)
     app.command("gateway")(gateway)
 

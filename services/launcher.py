@@ -18,13 +18,14 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
 from geact_proto import ACTION_KEY_TEMPLATE, OBSERVATION_KEY_TEMPLATE, WORKER_STAGES
 from geact_proto.zconfig import DEFAULT_ENDPOINT
 
+from geact_server.dataclass_cli import option
 from services.pdeathsig import with_pdeathsig
 
 
@@ -54,22 +55,30 @@ def parse_replicas(text: str) -> dict[str, int]:
 
 @dataclass(frozen=True)
 class ServeSettings:
-    preset: Optional[str] = None
-    checkpoint: Optional[str] = None
-    http_host: str = "127.0.0.1"
-    http_port: int = 8000
-    zenoh_listen: str = DEFAULT_ENDPOINT
-    replicas: dict[str, int] = field(default_factory=lambda: parse_replicas(""))
-    torch_threads: int = 1
-    runtime: str = "default"
-    max_batch: int = 8
-    max_wait_ms: float = 1.0
-    stage_timeout_s: float = 10.0
-    ready_timeout_s: float = 180.0
-    grace_s: float = 5.0
-    state_file: Optional[str] = None  # JSON with the children's pids (tests, tooling)
-    openpi_port: Optional[int] = None  # the gateway also serves openpi clients (websocket) here
-    worker_metrics_port: Optional[int] = None  # worker j serves its /metrics on this port + j
+    """`geact serve`'s options are these fields (geact_server/dataclass_cli.py: type, default, help)."""
+
+    preset: Optional[str] = option(None, "preset with RANDOM weights (debug, small, sim, paper)")
+    checkpoint: Optional[str] = option(None, "checkpoint directory, or a training run's folder (its latest "
+                                       "checkpoint); default: the shipped checkpoints/sim", metavar="DIR")
+    http_host: str = option("127.0.0.1", "HTTP bind address (loopback by default)")
+    http_port: int = option(8000, "HTTP port")
+    zenoh_listen: str = option(DEFAULT_ENDPOINT, "Zenoh endpoint the gateway listens on")
+    replicas: dict[str, int] = option(factory=lambda: parse_replicas(""), help="replicas per worker kind, e.g. "
+                                      "svp=2,idm=2", cli_type=str, parse=parse_replicas, cli_default="")
+    torch_threads: int = option(1, "torch threads per worker process", min=1)
+    runtime: str = option("default", "how workers run the model: eager, default (IDM K/V cache, grounding "
+                          "cache), compiled (torch.compile; ~1-2 min to start)")
+    max_batch: int = option(8, "dynamic batching: most requests per model call", min=1)
+    max_wait_ms: float = option(1.0, "dynamic batching: hold a lone request this long", min=0)
+    stage_timeout_s: float = option(10.0, "seconds per stage hop before 503", min=0.1, flag="--stage-timeout")
+    ready_timeout_s: float = option(180.0, "seconds to wait for /readyz", flag="--ready-timeout")
+    grace_s: float = option(5.0, "on stop: seconds each child has after SIGTERM before SIGKILL", min=0,
+                            flag="--grace")
+    state_file: Optional[str] = option(None, "write the children's pids here (JSON; tests, tooling)")
+    openpi_port: Optional[int] = option(None, "also serve openpi clients (websocket) on this port; off unless given",
+                                        min=0, max=65535)
+    worker_metrics_port: Optional[int] = option(None, "workers serve Prometheus metrics on this port and the next "
+                                                "ones, one each (printed); off unless given", min=1, max=65535)
 
     def __post_init__(self) -> None:
         if (self.preset is None) == (self.checkpoint is None):

@@ -26,8 +26,10 @@ import torch.distributed as dist
 from geact_server.checkpoint import latest_checkpoint
 from geact_server.data import LatentCache, ResumableSampler, TrainingData, collate, compute_norm_stats, open_sources
 from geact_server.data.samples import STAGES, SampleConfig
+from geact_server.dataclass_cli import option
 from geact_server.models.coae_transfer import TRANSFER_INITS
 from geact_server.normalization import NormStats
+from geact_server.objectives.kaso import VARIANTS
 from geact_server.policy import Policy
 from geact_server.training.optim import GRAD_CLIP, build_optimizer, cooldown_steps, lr_at, set_lr
 from geact_server.training.phases import STAGE_CLASSES, CoAEStage, compute_latent_stats
@@ -42,40 +44,73 @@ NEEDS_VLM = ("svp", "cotrain")
 STAGE_COOLDOWN = {"svp": 0.1}
 
 
+def _teachers(items: list[str]) -> dict[str, str]:
+    """`--teacher NAME=DIR` (repeatable) -> {NAME: DIR}."""
+    out = {}
+    for it in items:
+        if "=" not in it:
+            raise ValueError(f"expected NAME=DIR, got {it!r}")
+        name, path = it.split("=", 1)
+        out[name] = path
+    return out
+
+
+# --help sections
+_COAE, _SVP, _RUN, _DATA = "Stage coae", "Stages svp and cotrain", "Logging and checkpoints", "Data"
+
+
 @dataclass
 class TrainConfig:
-    stage: str
-    data: list[str]
-    out: str
-    preset: str = "small"
-    init: Optional[str] = None
-    steps: int = 1000
-    batch: Optional[int] = None  # per process
-    lr: Optional[float] = None
-    warmup: Optional[int] = None  # default: the paper's, capped at steps // 10 (the log says so)
-    cooldown: Optional[float] = None  # final linear decay to 0: steps, or a fraction (< 1); default STAGE_COOLDOWN
-    bf16: bool = False
-    seed: int = 0
-    variant: str = "kaso"
-    log_every: int = 10
-    ckpt_every: int = 500
-    ckpt_minutes: float = 5.0  # also checkpoint after this much wall time (0: steps only)
-    resume: bool = False
-    zero1: Optional[bool] = None  # default: on for the paper preset under torchrun
-    embodiment: Optional[str] = None
-    latent_cache: Optional[str] = None
-    lpips: Optional[str] = None
-    teachers: dict = field(default_factory=dict)  # name -> local dir (coae alignment)
-    p_goal: float = 0.05
-    adv_weight: float = 0.1
-    colour_weight: float = 0.0  # coae: saturation-weighted reconstruction term (phases.colour_saliency)
-    workers: int = 0
-    keep_decoded: int = 0
-    keep_checkpoints: int = 3
-    latent_stats_samples: int = 256  # coae: rows encoded for the per-channel latent statistics
-    progress: bool = True
-    init_dcae: Optional[str] = None  # coae: a local diffusers DC-AE folder to transfer from (Sec. 3.1)
-    dcae_transfer: str = "random"  # "random" (paper: new latent channels random) or "copy" (function-preserving)
+    """One training run. Each field is a `geact train` option (geact_server/dataclass_cli.py): its type,
+    default and the help below are the flag's; a new field is a new flag."""
+
+    stage: str = option(help="phase to train", argument=True, choices=STAGES)
+    data: list[str] = option(help="LeRobot v3 dataset folder (repeat for several sources)", metavar="DIR")
+    out: str = option(help="output folder (log.jsonl, checkpoints/, latest.json)", metavar="DIR")
+    preset: str = option("small", "policy preset: paper, small, sim, debug")
+    init: Optional[str] = option(None, "start from this checkpoint (or a previous --out)", metavar="DIR")
+    steps: int = option(1000, "optimizer steps of the run", min=1)
+    batch: Optional[int] = option(None, "per-process batch (default: the paper's)", min=1)
+    lr: Optional[float] = option(None, "peak learning rate (default: the paper's, 1e-4)")
+    warmup: Optional[int] = option(None, "linear warmup steps (default: the paper's, capped at steps // 10; "
+                                   "the log says so)", min=0)
+    cooldown: Optional[float] = option(None, "final linear decay of the rate to 0 over the last N steps, or this "
+                                       "fraction of --steps if < 1 (default: svp 0.1, App. B.3; other phases 0)",
+                                       min=0)
+    bf16: bool = option(False, "bf16 autocast")
+    seed: int = option(0, "seed of the preset's weights, the sample order and the per-sample noise")
+    variant: str = option("kaso", "cotrain only", choices=VARIANTS, panel=_SVP)
+    log_every: int = option(10, "a log.jsonl line every N steps", min=1, panel=_RUN)
+    ckpt_every: int = option(500, "checkpoint every N steps (and at the end)", min=1, panel=_RUN)
+    ckpt_minutes: float = option(5.0, "also checkpoint every M minutes of wall time (0: steps only)", min=0,
+                                 panel=_RUN)
+    resume: bool = option(False, "continue <out>/latest exactly", panel=_RUN)
+    zero1: Optional[bool] = option(None, "ZeRO-1 sharded optimizer state (default: on for the paper preset under "
+                                   "torchrun)")
+    embodiment: Optional[str] = option(None, "overrides info.json robot_type", panel=_DATA)
+    latent_cache: Optional[str] = option(None, "folder of CoAE-encoded latents (stages after coae)", metavar="DIR",
+                                         panel=_DATA)
+    lpips: Optional[str] = option(None, "local LPIPS weights folder", metavar="DIR", panel=_COAE)
+    teachers: dict = option(factory=dict, help="frozen alignment teacher (a local model folder, or NAME=vlm: the "
+                            "preset VLM's own vision tower); repeatable", flag="--teacher", metavar="NAME=DIR",
+                            cli_type=list[str], parse=_teachers, panel=_COAE)
+    p_goal: float = option(0.05, "svp: fraction of goal-frame samples (null-text tokens; App. B.3)",
+                           min=0, max=1, panel=_SVP)
+    adv_weight: float = option(0.1, "adversarial (PatchGAN) weight; 0 = off", min=0, panel=_COAE)
+    colour_weight: float = option(0.0, "saturation-weighted reconstruction term (phases.colour_saliency)", min=0,
+                                  panel=_COAE)
+    workers: int = option(0, "data-loader processes preparing the next batches while a step runs (0: the "
+                          "training process decodes them itself)", min=0, panel=_DATA)
+    keep_decoded: int = option(0, "episodes kept decoded in memory (by each data-loader process with --workers)",
+                               min=0, panel=_DATA)
+    keep_checkpoints: int = option(3, "newest checkpoints kept in <out>/checkpoints (older ones are deleted)", min=1,
+                                   panel=_RUN)
+    latent_stats_samples: int = option(256, "rows encoded for the per-channel latent statistics", min=1, panel=_COAE)
+    progress: bool = option(True, "progress bar on stderr", panel=_RUN)
+    init_dcae: Optional[str] = option(None, "start from this local diffusers DC-AE folder, widening its latent "
+                                      "(Sec. 3.1)", metavar="DIR", panel=_COAE)
+    dcae_transfer: str = option("random", "with --init-dcae: random (paper: new latent channels random) or copy "
+                                "(function-preserving)", choices=TRANSFER_INITS, panel=_COAE)
     notes: list = field(default_factory=list, init=False)  # caps and choices, written to the start event
 
     def __post_init__(self) -> None:
@@ -160,6 +195,7 @@ class Trainer:
         self.optimizers = {n: build_optimizer(ps, cfg.lr, self.zero1) for n, ps in self.param_groups.items()}
         self._wrap_ddp()
         self.step = 0
+        self._loader, self._loader_step = None, 0  # --workers: built by the first next_batch
         if cfg.resume:
             self._resume()
 
@@ -218,8 +254,25 @@ class Trainer:
     # -- one step ------------------------------------------------------------------------------
 
     def next_batch(self) -> dict:
-        keys = self.sampler.batch(self.step)
-        return collate([self.data[k] for k in keys])
+        """The batch of step `self.step`: built here, or with --workers N by N data-loader processes
+        ahead of the step (the same batch: a sample depends only on its key) for steps < cfg.steps."""
+        if self.cfg.workers == 0 or self.step >= self.cfg.steps:
+            return collate([self.data[k] for k in self.sampler.batch(self.step)])
+        if self._loader is None or self._loader_step != self.step:  # first use (after a resume), or a jump
+            self.close_loader()
+            self._loader = iter(torch.utils.data.DataLoader(
+                self.data, batch_sampler=_BatchKeys(self.sampler, self.step, self.cfg.steps), collate_fn=collate,
+                num_workers=self.cfg.workers, worker_init_fn=_loader_worker_init,
+                pin_memory=self.device.type == "cuda"))
+            self._loader_step = self.step
+        self._loader_step += 1
+        return next(self._loader)
+
+    def close_loader(self) -> None:
+        """Stop the data-loader processes (--workers); the next batch starts new ones."""
+        loader, self._loader = self._loader, None
+        if loader is not None and hasattr(loader, "_shutdown_workers"):
+            loader._shutdown_workers()
 
     def zero_grad(self) -> None:
         for o in self.optimizers.values():
@@ -345,12 +398,32 @@ class Trainer:
                         log.write(json.dumps({"event": "stopped", "signal": stop.name, "step": self.step}) + "\n")
                     raise TrainingStopped(stop.signal, self.step)
         finally:
+            self.close_loader()
             stop.restore()
             if bar:
                 bar.close()
             if log:
                 log.close()
         return latest_checkpoint(self.out) or self.out
+
+
+class _BatchKeys(torch.utils.data.Sampler):
+    """The sampler's batches of steps [start, stop), in order: a DataLoader batch_sampler."""
+
+    def __init__(self, sampler: ResumableSampler, start: int, stop: int):
+        self.sampler, self.start, self.stop = sampler, start, stop
+
+    def __len__(self) -> int:
+        return max(0, self.stop - self.start)
+
+    def __iter__(self):
+        return (self.sampler.batch(b) for b in range(self.start, self.stop))
+
+
+def _loader_worker_init(_worker_id: int) -> None:
+    """Ctrl-C is the training process's to handle (finish the step, checkpoint): a data-loader
+    process that took it too would exit and fail the step in flight."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _jsonable(d: dict) -> dict:

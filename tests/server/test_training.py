@@ -83,6 +83,26 @@ def test_checkpoint_carries_norm_and_latent_stats(ds, tmp_path):
     assert not torch.equal(pol.coae.latent_std, torch.ones_like(pol.coae.latent_std))
 
 
+def test_workers_build_the_same_batches(ds, cache, tmp_path):
+    """--workers N: data-loader processes prepare exactly the batches the training process would
+    (a sample depends only on its key), in step order, also after a jump and past the end; a run
+    stops them."""
+    tr = Trainer(_cfg(ds, tmp_path / "w", "idm", steps=3, latent_cache=cache, workers=2))
+    for step in (0, 1, 2, 0, 3):  # in order, a jump back (a new loader from that step), past the end
+        tr.step = step
+        pooled = tr.next_batch()
+        tr.cfg.workers = 0
+        plain = tr.next_batch()
+        tr.cfg.workers = 2
+        assert pooled.keys() == plain.keys() and pooled["instruction"] == plain["instruction"]
+        assert all(torch.equal(pooled[k], plain[k]) for k in plain if k != "instruction"), step
+    tr.step = 0
+    tr.run()
+    assert tr._loader is None  # the run stopped its data-loader processes
+    log = [json.loads(x) for x in (tmp_path / "w" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log if "loss" in r] == [1, 2, 3] and log[0]["config"]["workers"] == 2
+
+
 def test_train_cli(ds, tmp_path):
     app = typer.Typer()
     register(app)
