@@ -170,9 +170,12 @@ def test_console_follows_a_running_simulation(stack, browser):
     assert all(n >= 1 for _, n in workers), workers
     js(browser, "window.__sameDocument = true;")  # survives only if the page never reloads
 
+    # Paced at 30 Hz as a robot is (--async): unpaced, the debug preset's 8 calls can all be over before
+    # the page has loaded one request's frames, and then no "next request" ever comes. Two episodes
+    # give 16 requests over ~16 s; the finally kills what is left.
     sim = subprocess.Popen(
         [sys.executable, "-m", "robot_client", "simulate", "--task", "pick-red-cube-left", "--policy", "remote",
-         "--server", url, "--future", "--timeout", "60"],
+         "--server", url, "--future", "--timeout", "60", "--async", "--episodes", "2"],
         cwd=ROOT, env=stack["env"], start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         wait_for(lambda: _loaded(_robot(browser)), 180, "the first request's views, futures and plot", 0.25)
