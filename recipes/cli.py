@@ -47,9 +47,12 @@ def register(app: typer.Typer) -> None:
                     raise typer.BadParameter(str(e).strip("'\""), param_hint="--tasks") from None
             cfg = cfg.with_tasks(tuple(tasks))
         if init is not None:
-            if not (init / "config.json").is_file() and not (init / "latest.json").is_file():
-                raise typer.BadParameter(f"expected a checkpoint or training-run folder, got {str(init)!r}",
-                                         param_hint="--init")
+            from geact_server.checkpoint import CheckpointError, read_manifest, resolve_checkpoint
+
+            try:  # the one definition of a checkpoint (or a run folder's latest one), before any step runs
+                read_manifest(resolve_checkpoint(init))
+            except CheckpointError as e:
+                raise typer.BadParameter(str(e), param_hint="--init") from None
             cfg = dataclasses.replace(cfg, init=str(init))
         try:
             state = RecipeRun(cfg, out, resume=resume, device=device).run(only=list(only or []))
