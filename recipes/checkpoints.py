@@ -68,6 +68,24 @@ def _stage_summary(run: Path) -> dict:
             "samples_per_s_median": sorted(r["samples_per_s"] for r in steps)[len(steps) // 2]}
 
 
+def recipe_command(out: Path, state: dict) -> str:
+    """The `geact recipe` command line that made this run: its name plus whatever differs from the
+    registered recipe (--init, --data-from, --steps)."""
+    from recipes.config import RECIPES
+
+    cfg = state["recipe"]
+    cmd = f"geact recipe {cfg['name']} --out {out}"
+    base = RECIPES.get(cfg["name"]).to_dict() if cfg["name"] in RECIPES.names() else cfg
+    if cfg.get("init") and cfg["init"] != base.get("init"):
+        cmd += f" --init {cfg['init']}"
+    if state.get("data_from"):
+        cmd += f" --data-from {state['data_from']}"
+    for stage in ("coae", "svp", "idm", "cotrain"):
+        if cfg[stage]["steps"] != base[stage]["steps"]:
+            cmd += f" --steps {stage}={cfg[stage]['steps']}"
+    return cmd
+
+
 def write_model_card(out: Path, state: dict) -> Path:
     """<out>/checkpoint/MODEL_CARD.md: the command, seeds, steps, wall time, machine, evaluation."""
     cfg = state["recipe"]
@@ -75,11 +93,13 @@ def write_model_card(out: Path, state: dict) -> Path:
     results = out / "eval" / "results.md"
     lines = [f"# GE-Act 2.0 `{cfg['preset']}` checkpoint from `geact recipe {cfg['name']}`", "",
              "Trained end to end on this repository's simulated ALOHA by one command:", "",
-             f"    geact recipe {cfg['name']} --out {out}" + (f" --init {cfg['init']}" if cfg.get("init") else ""), "",
+             "    " + recipe_command(out, state), "",
              *([f"It continues `{cfg['init']}` (that checkpoint's card says how it was made): its CoAE is kept "
                 "frozen, and the planner and the IDM start from its weights and statistics.", ""]
                if cfg.get("init") else []),
              "## Data", "",
+             *([f"The recordings and latent cache of `{state['data_from']}` (not re-recorded).", ""]
+               if state.get("data_from") else []),
              f"Scripted-expert demonstrations (`robot_client record`), {cfg['episodes']} per task: "
              + ", ".join(f"`{t}`" for t in cfg["tasks"]) + ".", "",
              "Recording seeds (first seed per task; the recorder takes consecutive seeds and skips an expert "

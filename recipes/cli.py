@@ -1,4 +1,5 @@
-"""`geact recipe NAME --out DIR [--resume] [--tasks ...] [--device cpu|cuda] [--only STEP ...]`."""
+"""`geact recipe NAME --out DIR [--resume] [--tasks ...] [--device cpu|cuda] [--only STEP ...]
+[--init CHECKPOINT] [--data-from RUN] [--steps STAGE=N ...]`."""
 
 from __future__ import annotations
 
@@ -19,7 +20,11 @@ def register(app: typer.Typer) -> None:
                only: Optional[list[str]] = typer.Option(None, "--only", help="run only these steps"),
                init: Optional[Path] = typer.Option(None, help="continue this checkpoint: its CoAE encodes the "
                                                              "cache, svp and idm start from it (recipe "
-                                                             "`continue` defaults to checkpoints/sim)")) -> None:
+                                                             "`continue` defaults to checkpoints/sim)"),
+               data_from: Optional[Path] = typer.Option(None, help="train on this finished run's recordings "
+                                                                  "and latent cache instead of recording"),
+               steps: Optional[list[str]] = typer.Option(None, "--steps", help="STAGE=N: train a stage (coae, "
+                                                                              "svp, idm, cotrain) N steps")) -> None:
         """Record demonstrations, train coae -> svp || idm -> cotrain (KASO), export, evaluate."""
         import dataclasses
         import sys
@@ -54,8 +59,16 @@ def register(app: typer.Typer) -> None:
             except CheckpointError as e:
                 raise typer.BadParameter(str(e), param_hint="--init") from None
             cfg = dataclasses.replace(cfg, init=str(init))
+        for item in steps or []:
+            stage, _, n = item.partition("=")
+            if stage not in ("coae", "svp", "idm", "cotrain") or not n.isdigit() or int(n) < 1:
+                raise typer.BadParameter(f"expected STAGE=N with STAGE one of coae, svp, idm, cotrain and N >= 1, "
+                                         f"got {item!r}", param_hint="--steps")
+            run = getattr(cfg, stage)
+            cfg = dataclasses.replace(cfg, **{stage: dataclasses.replace(run, steps=int(n),
+                                                                         warmup=min(run.warmup, int(n)))})
         try:
-            state = RecipeRun(cfg, out, resume=resume, device=device).run(only=list(only or []))
+            state = RecipeRun(cfg, out, resume=resume, device=device, data_from=data_from).run(only=list(only or []))
         except RecipeStopped as e:
             typer.echo(str(e), err=True)
             raise typer.Exit(128 + e.signum) from None

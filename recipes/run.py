@@ -6,6 +6,7 @@
     <out>/coae|svp|idm|cotrain/ training runs (`geact train`: log.jsonl, checkpoints/, latest.json);
                                no coae/ when the recipe continues a checkpoint (`init`)
     <out>/cache/               the latent cache (frames encoded by the trained, frozen CoAE)
+                               (with --data-from RUN: no data/ or cache/, RUN's are read)
     <out>/pretrained/          SVP from svp + IDM from idm: where cotrain starts
     <out>/checkpoint/          the exported result (half precision) + MODEL_CARD.md
     <out>/eval/                results.json / results.md / results.png through the served path
@@ -62,6 +63,9 @@ class RecipeRun:
     resume: bool = False
     device: str = "cpu"  # cpu: children see no GPU; cuda: trainers use the first visible GPU
     data_root: Optional[Path] = None  # where <task>/ datasets live (default <out>/data)
+    # Train on another run's recordings and latent cache instead of recording (`--data-from RUN`):
+    # the cache is keyed by the CoAE's hash, so the same frozen CoAE finds it complete.
+    data_from: Optional[Path] = None
     live: bool = True  # rich progress on a terminal; log lines otherwise
     children: list[Child] = field(default_factory=list)
     stop_signal: int = 0
@@ -70,6 +74,10 @@ class RecipeRun:
     @property
     def state_file(self) -> Path:
         return self.out / "recipe.json"
+
+    @property
+    def cache_dir(self) -> Path:
+        return (self.data_from or self.out) / "cache"
 
     @property
     def coae_source(self) -> Path:
@@ -84,8 +92,12 @@ class RecipeRun:
                 raise RecipeError(f"{self.out}: holds recipe {old['name']!r} with tasks {old['tasks']} from "
                                   f"{old.get('init')}, not {self.cfg.name!r} with {list(self.cfg.tasks)} from "
                                   f"{self.cfg.init}; use another --out")
+            if state.get("data_from") != (str(self.data_from) if self.data_from else None):
+                raise RecipeError(f"{self.out}: trained on the data of {state.get('data_from')}, not "
+                                  f"{self.data_from}; use another --out")
             return state
-        return {"recipe": self.cfg.to_dict(), "done": {}, "started_unix": int(time.time()), "machine": machine()}
+        return {"recipe": self.cfg.to_dict(), "done": {}, "started_unix": int(time.time()), "machine": machine(),
+                "data_from": str(self.data_from) if self.data_from else None}
 
     def save_state(self, state: dict) -> None:
         tmp = self.state_file.with_suffix(".tmp")
@@ -154,11 +166,31 @@ class RecipeRun:
 
     # ------------------------------------------------------------------ steps
     def data_dirs(self) -> list[str]:
-        return [str((self.data_root or self.out / "data") / t) for t in self.cfg.tasks]
+        root = self.data_root or (self.data_from or self.out) / "data"
+        return [str(root / t) for t in self.cfg.tasks]
+
+    def reuse_recordings(self, state: dict) -> None:
+        """`--data-from RUN`: take RUN's finished recordings (and their seeds, for the model card and
+        the evaluation's disjointness check) instead of recording."""
+        src_file = self.data_from / "recipe.json"
+        if not src_file.is_file():
+            raise RecipeError(f"--data-from {self.data_from}: expected a recipe run folder with recipe.json, "
+                              "found none")
+        src = json.loads(src_file.read_text())
+        missing = [t for t in self.cfg.tasks if t not in src.get("record_seeds", {})
+                   or not (self.data_from / "data" / t / "meta" / "info.json").is_file()]
+        if "record" not in src["done"] or missing:
+            raise RecipeError(f"--data-from {self.data_from}: expected finished recordings of {list(self.cfg.tasks)}, "
+                              f"missing {missing or 'the record step'}")
+        state["record_seeds"] = {t: src["record_seeds"][t] for t in self.cfg.tasks}
+        state["record_summary"] = {t: src["record_summary"][t] for t in self.cfg.tasks}
+        self.save_state(state)
 
     def step_record(self, state: dict, bar) -> None:
         from robot_client.seeds import RECORD_SEED_BASE
 
+        if self.data_from:
+            return self.reuse_recordings(state)
         seeds = state.setdefault("record_seeds", {})
         todo = []
         for task in self.cfg.tasks:
@@ -209,18 +241,18 @@ class RecipeRun:
     def train(self, stages: list[tuple[str, StageRun, Optional[Path], Optional[Path]]], bar) -> None:
         threads = max(1, 2 // len(stages))
         kids = [self.spawn(s, self.train_argv(s, run, init, cache), threads=threads,
-                           progress=_train_progress(self.out / s / "log.jsonl", run.steps))
+                           progress=train_progress(self.out / s / "log.jsonl", run.steps))
                 for s, run, init, cache in stages]
         self.wait(kids, bar)
 
     def step_cache(self, bar) -> None:
         argv = [sys.executable, "-m", "recipes.cache", "--checkpoint", str(self.coae_source),
-                "--cache", str(self.out / "cache")]
+                "--cache", str(self.cache_dir)]
         for d in self.data_dirs():
             argv += ["--data", d]
         total = len(self.cfg.tasks) * self.cfg.episodes
         self.wait([self.spawn("cache", argv, threads=2,
-                              progress=lambda: (len(list((self.out / "cache").glob("*/*/ep*.safetensors"))), total))],
+                              progress=lambda: (len(list(self.cache_dir.glob("*/*/ep*.safetensors"))), total))],
                   bar)
 
     def step_merge(self) -> None:
@@ -285,7 +317,7 @@ class RecipeRun:
         elif step == "cache":
             self.step_cache(bar)
         elif step == "svp+idm":
-            cache = self.out / "cache"
+            cache = self.cache_dir
             jobs = [("svp", c.svp, self.coae_source, cache), ("idm", c.idm, self.coae_source, cache)]
             if c.jobs >= 2:
                 self.train(jobs, bar)
@@ -295,7 +327,7 @@ class RecipeRun:
         elif step == "merge":
             self.step_merge()
         elif step == "cotrain":
-            self.train([("cotrain", c.cotrain, self.out / "pretrained", self.out / "cache")], bar)
+            self.train([("cotrain", c.cotrain, self.out / "pretrained", self.cache_dir)], bar)
         elif step == "export":
             self.step_export()
         elif step == "eval":
@@ -317,7 +349,7 @@ def _share_niceness(pid: int) -> None:
 # ---------------------------------------------------------------------- progress
 
 
-def _train_progress(log: Path, total: int) -> Callable[[], tuple[int, int]]:
+def train_progress(log: Path, total: int) -> Callable[[], tuple[int, int]]:
     def read() -> tuple[int, int]:
         step = 0
         if log.is_file():

@@ -121,3 +121,30 @@ def test_registry_and_configs():
         StageRun(steps=10, batch=1, lr=1e-3, warmup=11)
     with pytest.raises(Exception, match="recipe"):
         RECIPES.get("simm")
+
+
+def test_data_from_trains_on_another_runs_recordings_and_cache(finished, tmp_path):
+    """`--data-from RUN`: nothing is recorded or cached in the new folder, RUN's seeds are kept for
+    the card and the disjointness check, `--steps` overrides a stage's count, and both show in the
+    model card's command line."""
+    src = finished[0]
+    out = tmp_path / "again"
+    init = src / "checkpoint"
+    proc = _recipe(out, "--data-from", str(src), "--init", str(init), "--steps", "idm=3", "--only", "record",
+                   "--only", "coae", "--only", "cache")
+    text = proc.communicate(timeout=600)[0]
+    assert proc.returncode == 0, text
+    assert not (out / "data").exists() and not (out / "cache").exists()
+    state, before = (json.loads((d / "recipe.json").read_text()) for d in (out, src))
+    assert state["record_seeds"] == before["record_seeds"] and state["data_from"] == str(src)
+    assert state["recipe"]["idm"]["steps"] == 3
+    from recipes.checkpoints import recipe_command
+
+    assert recipe_command(out, state) == (f"geact recipe debug --out {out} --init {init} "
+                                          f"--data-from {src} --steps idm=3")
+    other = _recipe(out, "--resume", "--init", str(init))  # without --data-from: refused, naming it
+    assert other.wait(timeout=120) == 1 and str(src) in other.communicate()[0]
+    bad = _recipe(tmp_path / "bad", "--steps", "svp=x")
+    assert bad.wait(timeout=120) == 2 and "STAGE=N" in bad.communicate()[0]
+    empty = _recipe(tmp_path / "none", "--data-from", str(tmp_path))
+    assert empty.wait(timeout=120) == 1 and "recipe.json" in empty.communicate()[0]
