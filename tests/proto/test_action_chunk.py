@@ -117,3 +117,15 @@ def test_construction_checks() -> None:
     assert failure(robot_id="a/b").field == "robot_id"
     assert failure(future_frames={"top": [np.zeros((4, 4), np.uint8)]}).field == "future_frames.top[0]"
     assert failure(future_frames={"top": image()}).field == "future_frames"
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "x" * 65, 7, None])
+def test_chunk_id_is_checked_like_the_predicted_frames_one(bad: Any) -> None:
+    """The id names GET /futures/{chunk_id}: a chunk and its PredictedFrames share one check."""
+    from geact_proto.schemas.futures import PredictedFrames
+
+    err = failure(chunk_id=bad)
+    assert err.field == "chunk_id"
+    with pytest.raises(ValidationFailure) as info:
+        PredictedFrames(chunk_id=bad, frames={"top": [image()]}, timing_ms={"decode": 1.0, "total": 2.0})
+    assert info.value.field == "chunk_id"

@@ -16,8 +16,9 @@ from pydantic import BeforeValidator, ValidationInfo
 
 from geact_proto.constants import DENSE_ACTIONS, SPARSE_ACTIONS
 from geact_proto.embodiments import get_embodiment
+from geact_proto.errors import ValidationFailure
 from geact_proto.keys import check_robot_id
-from geact_proto.schemas._arrays import Pattern, require_array
+from geact_proto.schemas._arrays import Pattern, describe, require_array
 from geact_proto.schemas._base import check_request_id
 from geact_proto.schemas._fields import (
     Frame,
@@ -50,6 +51,14 @@ def Array(kind: str, pattern: Pattern, *, finite: bool = False) -> Any:
     return Annotated[np.ndarray, checked(require_array, kind=kind, pattern=pattern, finite=finite)]
 
 
+def _check_chunk_id(v: Any, field: str) -> str:
+    # It names GET /futures/{chunk_id} and a console entry: the key-chunk alphabet, as a request id
+    # (no "/", "*" or "?"), and short.
+    if not isinstance(v, str) or not 1 <= len(v) <= 64:
+        raise ValidationFailure(field, "a chunk id of 1 to 64 characters", describe(v))
+    return check_request_id(v, field)
+
+
 def _embodiment_name(v: Any, field: str) -> str:
     return get_embodiment(v, field=field).name
 
@@ -57,6 +66,7 @@ def _embodiment_name(v: Any, field: str) -> str:
 Protocol = Annotated[str, checked(check_protocol)]  # PROTOCOL_VERSION, else PROTOCOL_MISMATCH
 RequestId = Annotated[str, checked(check_request_id)]
 RobotId = Annotated[str, checked(check_robot_id)]
+ChunkId = Annotated[str, checked(_check_chunk_id)]  # one ActionChunk's id; its PredictedFrames carry it too
 EmbodimentName = Annotated[str, checked(_embodiment_name)]  # a registered name, with a "did you mean"
 Instruction = Annotated[str, checked(check_instruction)]
 State = Annotated[np.ndarray, checked(coerce_state)]  # finite float32 [n]; n is checked against the embodiment

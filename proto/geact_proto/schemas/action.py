@@ -16,7 +16,7 @@ from geact_proto.embodiments import get_embodiment
 from geact_proto.errors import ValidationFailure
 from geact_proto.schemas._arrays import describe, require_positive_finite
 from geact_proto.schemas._base import WireModel, new_request_id, raise_if_error
-from geact_proto.schemas._types import ChunkActions, Frames, Protocol, RobotId, Timings, checked
+from geact_proto.schemas._types import ChunkActions, ChunkId, Frames, Protocol, RobotId, Timings, checked
 
 
 def _check_execute_n(v: Any, field: str) -> int:
@@ -30,7 +30,7 @@ class ActionChunk(WireModel):
     sparse_actions: ChunkActions  # float32 [2, dof]
     execute_n: Annotated[int, checked(_check_execute_n)] = EXECUTE_N
     dt: Annotated[float, checked(require_positive_finite)] = DT
-    chunk_id: str = Field(default_factory=new_request_id)
+    chunk_id: ChunkId = Field(default_factory=new_request_id)
     timing_ms: Timings  # per stage, plus "total"
     model: str
     protocol: Protocol = PROTOCOL_VERSION

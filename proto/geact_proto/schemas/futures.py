@@ -14,17 +14,11 @@ from typing import Annotated, Any, Optional
 from geact_proto.errors import ValidationFailure
 from geact_proto.schemas._arrays import describe
 from geact_proto.schemas._base import WireModel, raise_if_error
-from geact_proto.schemas._types import Frames, RobotId, Timings, checked
-
-
-def _check_chunk_id(v: Any, field: str) -> str:
-    if not isinstance(v, str) or not 1 <= len(v) <= 64:
-        raise ValidationFailure(field, "a chunk id of 1 to 64 characters", describe(v))
-    return v
+from geact_proto.schemas._types import ChunkId, Frames, RobotId, Timings
 
 
 class PredictedFrames(WireModel):
-    chunk_id: Annotated[str, checked(_check_chunk_id)]  # the ActionChunk these frames were imagined for
+    chunk_id: ChunkId  # the ActionChunk these frames were imagined for
     frames: Frames  # view -> the 6 predicted frames, in time order
     timing_ms: Timings  # "decode" (the worker's compute) and "total" (since the request arrived)
     robot_id: Optional[RobotId] = None
