@@ -19,10 +19,11 @@ from safetensors.torch import load_file
 from recipes.config import PICK_TASKS, RECIPES, StageRun
 from recipes.run import STEPS
 from robot_client.seeds import RECORD_SEED_BASE
+from tests.fixtures.network import popen
 
 
 def _recipe(out: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "geact_cli", "recipe", "debug", "--out", str(out), *extra],
+    return popen([sys.executable, "-m", "geact_cli", "recipe", "debug", "--out", str(out), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")))
 
@@ -123,6 +124,7 @@ def test_registry_and_configs():
         RECIPES.get("simm")
 
 
+@pytest.mark.timeout(2700)  # run alone (-k), it builds the module's recipe fixture itself
 def test_data_from_trains_on_another_runs_recordings_and_cache(finished, tmp_path):
     """`--data-from RUN`: nothing is recorded or cached in the new folder, RUN's seeds are kept for
     the card and the disjointness check, `--steps` overrides a stage's count, and both show in the

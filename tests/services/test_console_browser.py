@@ -23,7 +23,7 @@ import httpx
 import pytest
 
 from services.launcher import free_port
-from tests.fixtures.network import endpoint, kill_group, wait_for
+from tests.fixtures.network import endpoint, kill_group, popen, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 TOKEN = "browser-test-token"
@@ -58,7 +58,7 @@ def stack(tmp_path_factory):
     log = tmp_path_factory.mktemp("console") / "serve.log"
     env = dict(os.environ, GEACT_API_TOKEN=TOKEN)
     with open(log, "w") as out:
-        launcher = subprocess.Popen(
+        launcher = popen(
             [sys.executable, "-m", "services.cli", "serve", "--preset", "debug", "--http-port", str(http_port),
              "--zenoh-listen", ep, "--stage-timeout", "60", "--ready-timeout", "1200"],
             cwd=ROOT, env=env, start_new_session=True, stdout=out, stderr=subprocess.STDOUT)
@@ -173,7 +173,7 @@ def test_console_follows_a_running_simulation(stack, browser):
     # Paced at 30 Hz as a robot is (--async): unpaced, the debug preset's 8 calls can all be over before
     # the page has loaded one request's frames, and then no "next request" ever comes. Two episodes
     # give 16 requests over ~16 s; the finally kills what is left.
-    sim = subprocess.Popen(
+    sim = popen(
         [sys.executable, "-m", "robot_client", "simulate", "--task", "pick-red-cube-left", "--policy", "remote",
          "--server", url, "--future", "--timeout", "60", "--async", "--episodes", "2"],
         cwd=ROOT, env=stack["env"], start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -21,7 +21,7 @@ from geact_proto.zconfig import ZenohSettings, open_session
 
 from services.launcher import free_port
 from tests.fixtures.bodies import frame, json_body, msgpack_doc
-from tests.fixtures.network import endpoint, kill_group, wait_for
+from tests.fixtures.network import endpoint, kill_group, popen, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 STAGE_TIMEOUT = 3.0
@@ -41,7 +41,7 @@ def _alive(pid: int) -> bool:
 
 def _spawn(args: list[str]) -> subprocess.Popen:
     # Own session: the finally-block can kill the whole group whatever the test did.
-    return subprocess.Popen([sys.executable, "-m", "services.cli", *args], cwd=ROOT, start_new_session=True,
+    return popen([sys.executable, "-m", "services.cli", *args], cwd=ROOT, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 

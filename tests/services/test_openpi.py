@@ -39,7 +39,7 @@ from services.gateway.openpi_obs import resize_with_pad, to_view_image  # noqa: 
 from services.launcher import free_port  # noqa: E402
 from services.worker import Worker, WorkerSettings  # noqa: E402
 from tests.fixtures.bodies import frame  # noqa: E402
-from tests.fixtures.network import endpoint, wait_for  # noqa: E402
+from tests.fixtures.network import endpoint, popen, wait_for  # noqa: E402
 
 # openpi-client 0.1.2 itself calls websockets' connect() outside a context manager.
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
@@ -271,7 +271,7 @@ def test_gateway_process_serves_openpi(tmp_path):
     started) a missing stage reported as a text frame; SIGTERM stops it."""
     http_port, ws_port, ep = free_port(), free_port(), endpoint(free_port())
     log = open(tmp_path / "gateway.log", "wb")
-    p = subprocess.Popen([sys.executable, "-m", "services.cli", "gateway", "--zenoh-listen", ep, "--http-port",
+    p = popen([sys.executable, "-m", "services.cli", "gateway", "--zenoh-listen", ep, "--http-port",
                           str(http_port), "--openpi-port", str(ws_port), "--stage-timeout", "2"], cwd=ROOT,
                          start_new_session=True, stdout=log, stderr=subprocess.STDOUT,
                          env=dict(os.environ, GEACT_API_TOKEN="tok"))
