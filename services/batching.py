@@ -13,11 +13,13 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Hashable, Optional
 
+from geact_server.dataclass_cli import option
+
 
 @dataclass(frozen=True)
 class BatchSettings:
-    max_batch: int = 8
-    max_wait_ms: float = 1.0
+    max_batch: int = option(8, "dynamic batching: most requests per model call", min=1)
+    max_wait_ms: float = option(1.0, "dynamic batching: hold a lone request this long (0: no hold)", min=0, max=1000)
 
     def __post_init__(self) -> None:
         if not isinstance(self.max_batch, int) or self.max_batch < 1:

@@ -1,8 +1,10 @@
-"""`geact serve | worker | gateway`: `serve`'s options are ServeSettings' fields (generated, as
-`geact train`'s are TrainConfig's: geact_server/dataclass_cli.py); `worker` and `gateway` are plain
-functions with typer.Option defaults. `register(app)` adds them to the main `geact` app.
+"""`geact serve | worker | gateway`: their options are the fields of ServeSettings (services/launcher.py),
+WorkerSettings (services/worker.py) and GatewaySettings (services/gateway/settings.py), generated
+as `geact train`'s are TrainConfig's (geact_server/dataclass_cli.py), so a field added there is a
+flag here. `register(app)` adds them to the main `geact` app.
 
-Run standalone with `python -m services.cli ...` (the launcher starts its children that way).
+Run standalone with `python -m services.cli ...` (the launcher starts its children that way, their
+command lines written from those same classes by dataclass_cli.to_argv).
 """
 
 from __future__ import annotations
@@ -15,16 +17,13 @@ from typing import Optional
 
 import typer
 
-from geact_proto import WORKER_STAGES
-from geact_proto.zconfig import DEFAULT_ENDPOINT
-
 from geact_server.dataclass_cli import typer_command
+from services.gateway.settings import GatewaySettings
 from services.launcher import ServeSettings
+from services.worker import WorkerSettings
 
-KINDS = list(WORKER_STAGES)
 
-
-def _source(preset: Optional[str], checkpoint: Optional[Path]) -> tuple[Optional[str], Optional[str]]:
+def _source(preset: Optional[str], checkpoint: Optional[str | Path]) -> tuple[Optional[str], Optional[str]]:
     """--checkpoint DIR (a checkpoint, or a training run: its latest), or --preset NAME (random weights),
     or neither: the shipped checkpoint."""
     if preset is not None and checkpoint is not None:
@@ -81,43 +80,23 @@ def serve(**values) -> None:
     os._exit(rc)
 
 
-def worker(
-    kind: str = typer.Argument(..., help=f"worker kind, one of {KINDS}"),
-    connect: str = typer.Option(DEFAULT_ENDPOINT, help="Zenoh endpoint(s) to connect to, comma-separated"),
-    listen: str = typer.Option("", help="Zenoh endpoint(s) to listen on (usually none)"),
-    mode: str = typer.Option("peer", help="Zenoh mode: peer or client"),
-    preset: Optional[str] = typer.Option(None, help="preset with random weights"),
-    checkpoint: Optional[Path] = typer.Option(None, help="checkpoint directory, or a training run's folder "
-                                                         "(its latest checkpoint)"),
-    seed: int = typer.Option(0, help="weight seed for --preset"),
-    worker_id: Optional[str] = typer.Option(None, help="id in liveliness/replica keys (default kind-host-pid)"),
-    max_batch: int = typer.Option(8, min=1),
-    max_wait_ms: float = typer.Option(1.0, min=0),
-    torch_threads: int = typer.Option(int(os.environ.get("GEACT_TORCH_THREADS", "1")), min=1),
-    runtime: str = typer.Option("default", help="eager, default or compiled (geact_server/runtime.py)"),
-    device: str = typer.Option("cpu", help="torch device, e.g. cuda:0"),
-    metrics_port: Optional[int] = typer.Option(None, min=0, max=65535, help="serve this worker's Prometheus "
-                                               "metrics on GET /metrics at this port (0: any free port); off "
-                                               "unless given"),
-    metrics_host: str = typer.Option("127.0.0.1", help="bind address of --metrics-port"),
-    log_level: str = typer.Option("info"),
-) -> None:
+def _settings(cls, **kw):
+    """cls(**kw), a ValueError of its checks reported as a usage error (exit 2), not a traceback."""
+    try:
+        return cls(**kw)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from None
+
+
+def worker(**values) -> None:
     """Serve one worker kind's stages over Zenoh until SIGTERM/SIGINT."""
-    from geact_proto.zconfig import ZenohSettings
+    from services.worker import run_worker
 
-    from services.batching import BatchSettings
-    from services.worker import WorkerSettings, run_worker
-
-    if kind not in KINDS:
-        raise typer.BadParameter(f"expected one of {KINDS}, got {kind!r}", param_hint="KIND")
-    preset, ckpt = _source(preset, checkpoint)
-    _logging(log_level)
-    zs = ZenohSettings.from_strings(listen=listen, connect=connect, mode=mode)
-    rc = run_worker(WorkerSettings(
-        kind=kind, zenoh=zs, preset=preset, checkpoint=ckpt, seed=seed, worker_id=worker_id,
-        batch=BatchSettings(max_batch, max_wait_ms), torch_threads=torch_threads, device=device,
-        runtime=_runtime(runtime),
-        metrics_port=metrics_port, metrics_host=metrics_host))
+    preset, ckpt = _source(values.pop("preset"), values.pop("checkpoint"))
+    settings = _settings(WorkerSettings, preset=preset, checkpoint=ckpt,
+                         **{**values, "runtime": _runtime(values["runtime"])})
+    _logging(settings.log_level)
+    rc = run_worker(settings)
     # Everything is undeclared and the session closed by now; skipping interpreter teardown
     # (torch/transformers/zenoh finalizers) makes the exit immediate and never hangs.
     logging.shutdown()
@@ -126,54 +105,30 @@ def worker(
     os._exit(rc)
 
 
-def gateway(
-    zenoh_listen: str = typer.Option(DEFAULT_ENDPOINT, help="Zenoh endpoint(s) to listen on"),
-    connect: str = typer.Option("", help="Zenoh endpoint(s) to connect to, e.g. a router"),
-    mode: str = typer.Option("peer", help="Zenoh mode: peer or client"),
-    http_host: str = typer.Option("127.0.0.1"),
-    http_port: int = typer.Option(8000),
-    stage_timeout: float = typer.Option(10.0, min=0.1, help="seconds per stage hop before 503"),
-    max_body_mb: float = typer.Option(32.0, help="request body cap (413 above)"),
-    body_timeout: float = typer.Option(30.0, min=0.1, max=3600, help="seconds a client may take to send its "
-                                                                     "body (408 after; stops slow-loris uploads)"),
-    model_name: Optional[str] = typer.Option(None, help="model name until a worker reports one"),
-    log_level: str = typer.Option("info"),
-    openpi_port: Optional[int] = typer.Option(None, min=0, max=65535,
-                                              help="also serve openpi clients (websocket, on --http-host) on this "
-                                                   "port; off unless given"),
-    console_robots: int = typer.Option(8, min=0, help="GET /console shows the latest request of this many "
-                                                      "robots; 0 turns the console off"),
-    drain_timeout: float = typer.Option(2.0, min=0.0, help="on SIGTERM: seconds to finish the requests in flight "
-                                                           "(new ones get 503) before answering the rest with 503"),
-) -> None:
+def gateway(**values) -> None:
     """Serve the HTTP API and Zenoh-native observations. Reads GEACT_API_TOKEN (bearer token)."""
-    from geact_proto.zconfig import ZenohSettings
-
-    from services.gateway import GatewaySettings, StageTimeouts, create_app
+    from services.gateway import create_app
     from services.gateway.server import serve_http
 
-    _logging(log_level)
-    settings = GatewaySettings(
-        zenoh=ZenohSettings.from_strings(listen=zenoh_listen, connect=connect, mode=mode),
-        timeouts=StageTimeouts.uniform(stage_timeout), api_token=GatewaySettings.token_from_env(),
-        max_body_bytes=int(max_body_mb * 1024 * 1024), body_timeout_s=body_timeout, model_name=model_name,
-        console_robots=console_robots)
+    s = _settings(GatewaySettings, api_token=GatewaySettings.token_from_env(), **values)
+    _logging(s.log_level)
     openpi = None
-    if openpi_port is not None:
+    if s.openpi_port is not None:
         from services.gateway.openpi import OpenpiSettings
 
-        openpi = OpenpiSettings(port=openpi_port, host=http_host)
+        openpi = OpenpiSettings(port=s.openpi_port, host=s.http_host)
     # On SIGTERM serve_http drains first (new requests 503, those in flight finish or get 503 after
     # --drain-timeout), then uvicorn stops; anything still running 2 s after that is cancelled
     # rather than holding the shutdown (all inside the launcher's 5 s grace).
-    serve_http(create_app(settings, openpi=openpi), drain_s=drain_timeout, host=http_host, port=http_port,
-               log_level=log_level, access_log=False, timeout_graceful_shutdown=2)
+    serve_http(create_app(s, openpi=openpi), drain_s=s.drain_timeout_s, host=s.http_host, port=s.http_port,
+               log_level=s.log_level, access_log=False, timeout_graceful_shutdown=2)
 
 
 def register(app: typer.Typer) -> None:
-    typer_command(app, ServeSettings, serve)  # its options are ServeSettings' fields
-    app.command("worker")(worker)
-    app.command("gateway")(gateway)
+    # Each command's options are its settings class's fields (nested ones flattened).
+    typer_command(app, ServeSettings, serve)
+    typer_command(app, WorkerSettings, worker)
+    typer_command(app, GatewaySettings, gateway)
 
 
 def main() -> None:

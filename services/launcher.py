@@ -6,6 +6,10 @@ in a preexec_fn) so they die with the launcher even if it is SIGKILLed; on SIGTE
 launcher stops them itself, the gateway first: it refuses new requests with 503 and finishes the
 ones in flight while the workers still serve them; then the workers. Each gets SIGTERM, a grace
 period from that signal, then SIGKILL.
+
+Each child's command line is a GatewaySettings / WorkerSettings built from ServeSettings
+(`gateway_settings`, `worker_settings`) and written as flags by geact_server.dataclass_cli.to_argv:
+the flags `geact gateway` / `geact worker` generate from those same classes parse it back.
 """
 
 from __future__ import annotations
@@ -23,10 +27,14 @@ from pathlib import Path
 from typing import Optional
 
 from geact_proto import ACTION_KEY_TEMPLATE, OBSERVATION_KEY_TEMPLATE, WORKER_STAGES
-from geact_proto.zconfig import DEFAULT_ENDPOINT
+from geact_proto.zconfig import DEFAULT_ENDPOINT, ZenohSettings
 
-from geact_server.dataclass_cli import option
+from geact_server.dataclass_cli import option, to_argv
+from services.batching import BatchSettings
+from services.gateway.settings import GatewaySettings, StageTimeouts
 from services.pdeathsig import with_pdeathsig
+from services.worker import WorkerSettings
+from services.zenoh_cli import split_endpoints
 
 
 def free_port() -> int:
@@ -53,6 +61,11 @@ def parse_replicas(text: str) -> dict[str, int]:
     return out
 
 
+def replicas_text(replicas: dict[str, int]) -> str:
+    """parse_replicas' inverse: {'grounding': 1, 'svp': 2, 'idm': 1} -> 'grounding=1,svp=2,idm=1'."""
+    return ",".join(f"{kind}={n}" for kind, n in replicas.items())
+
+
 @dataclass(frozen=True)
 class ServeSettings:
     """`geact serve`'s options are these fields (geact_server/dataclass_cli.py: type, default, help)."""
@@ -64,13 +77,14 @@ class ServeSettings:
     http_port: int = option(8000, "HTTP port")
     zenoh_listen: str = option(DEFAULT_ENDPOINT, "Zenoh endpoint the gateway listens on")
     replicas: dict[str, int] = option(factory=lambda: parse_replicas(""), help="replicas per worker kind, e.g. "
-                                      "svp=2,idm=2", cli_type=str, parse=parse_replicas, cli_default="")
+                                      "svp=2,idm=2", cli_type=str, parse=parse_replicas, unparse=replicas_text,
+                                      cli_default="")
     torch_threads: int = option(1, "torch threads per worker process", min=1)
     runtime: str = option("default", "how workers run the model: eager, default (IDM K/V cache, grounding "
                           "cache), compiled (torch.compile; ~1-2 min to start)")
     max_batch: int = option(8, "dynamic batching: most requests per model call", min=1)
-    max_wait_ms: float = option(1.0, "dynamic batching: hold a lone request this long", min=0)
-    stage_timeout_s: float = option(10.0, "seconds per stage hop before 503", min=0.1, flag="--stage-timeout")
+    max_wait_ms: float = option(1.0, "dynamic batching: hold a lone request this long", min=0, max=1000)
+    stage_timeout_s: float = option(10.0, "seconds per stage hop before 503", min=0.1, max=600, flag="--stage-timeout")
     ready_timeout_s: float = option(180.0, "seconds to wait for /readyz", flag="--ready-timeout")
     grace_s: float = option(5.0, "on stop: seconds each child has after SIGTERM before SIGKILL", min=0,
                             flag="--grace")
@@ -85,6 +99,21 @@ class ServeSettings:
             raise ValueError("serve: give exactly one of --preset or --checkpoint")
 
 
+def gateway_settings(s: ServeSettings) -> GatewaySettings:
+    """The gateway `geact serve` starts: listening on --zenoh-listen, serving HTTP (and openpi) as asked."""
+    return GatewaySettings(zenoh=ZenohSettings(listen=split_endpoints(s.zenoh_listen)),
+                           timeouts=StageTimeouts.uniform(s.stage_timeout_s),
+                           model_name=f"geact-{s.preset}" if s.preset else "geact",
+                           http_host=s.http_host, http_port=s.http_port, openpi_port=s.openpi_port)
+
+
+def worker_settings(s: ServeSettings, kind: str, metrics_port: Optional[int] = None) -> WorkerSettings:
+    """A worker `geact serve` starts: connected to the gateway's endpoint, serving --preset or --checkpoint."""
+    return WorkerSettings(kind=kind, zenoh=ZenohSettings(connect=split_endpoints(s.zenoh_listen)), preset=s.preset,
+                          checkpoint=s.checkpoint, batch=BatchSettings(s.max_batch, s.max_wait_ms),
+                          torch_threads=s.torch_threads, runtime=s.runtime, metrics_port=metrics_port)
+
+
 class Stack:
     def __init__(self, s: ServeSettings):
         self.s = s
@@ -94,6 +123,16 @@ class Stack:
         # name -> the command without the shim: the state file's `args`, what the soak harness re-runs
         # for a replacement (the shim's line names the launcher as the parent to die with).
         self.commands: dict[str, list[str]] = {}
+        # Every child's settings, built (and so checked) before any child starts; each child's command
+        # line is its settings written as flags (dataclass_cli.to_argv), parsed back by services/cli.py.
+        self.plan: list[tuple[str, GatewaySettings | WorkerSettings]] = [("gateway", gateway_settings(s))]
+        for kind, n in s.replicas.items():
+            for i in range(n):
+                port = None
+                if s.worker_metrics_port is not None:
+                    port = s.worker_metrics_port + len(self.plan) - 1  # the gateway is child 0
+                    self.metrics_urls[f"{kind}-{i}"] = f"http://127.0.0.1:{port}/metrics"
+                self.plan.append((f"{kind}-{i}", worker_settings(s, kind, port)))
 
     def _spawn(self, name: str, args: list[str]) -> None:
         cmd = [sys.executable, "-m", "services.cli", *args]
@@ -104,23 +143,8 @@ class Stack:
         print(f"geact serve: started {name} (pid {proc.pid})", flush=True)
 
     def start(self) -> None:
-        s = self.s
-        src = ["--preset", s.preset] if s.preset else ["--checkpoint", s.checkpoint]
-        self._spawn("gateway", ["gateway", "--zenoh-listen", s.zenoh_listen, "--http-host", s.http_host,
-                                "--http-port", str(s.http_port), "--stage-timeout", str(s.stage_timeout_s),
-                                "--model-name", f"geact-{s.preset}" if s.preset else "geact",
-                                *(["--openpi-port", str(s.openpi_port)] if s.openpi_port is not None else [])])
-        for kind, n in s.replicas.items():
-            for i in range(n):
-                metrics = []
-                if s.worker_metrics_port is not None:
-                    port = s.worker_metrics_port + len(self.children) - 1  # the gateway is child 0
-                    metrics = ["--metrics-port", str(port)]
-                    self.metrics_urls[f"{kind}-{i}"] = f"http://127.0.0.1:{port}/metrics"
-                self._spawn(f"{kind}-{i}", ["worker", kind, "--connect", s.zenoh_listen, *src,
-                                            "--torch-threads", str(s.torch_threads), "--runtime", s.runtime,
-                                            "--max-batch", str(s.max_batch),
-                                            "--max-wait-ms", str(s.max_wait_ms), *metrics])
+        for name, settings in self.plan:
+            self._spawn(name, ["gateway" if isinstance(settings, GatewaySettings) else "worker", *to_argv(settings)])
         self.write_state()
 
     def write_state(self) -> None:
@@ -177,10 +201,14 @@ class Stack:
 
 
 def run_stack(s: ServeSettings) -> int:
+    try:
+        stack = Stack(s)
+    except ValueError as e:  # a child's settings (e.g. a metrics port past 65535): before any child starts
+        print(f"geact serve: {e}", flush=True)
+        return 2
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    stack = Stack(s)
     try:
         stack.start()
         if not stack.wait_ready(stop):

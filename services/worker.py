@@ -40,10 +40,12 @@ from geact_proto import (
     error_packb,
     liveliness_key,
 )
-from geact_proto.zconfig import ZenohSettings, open_session
+from geact_proto.zconfig import DEFAULT_ENDPOINT, ZenohSettings, open_session
 
+from geact_server.dataclass_cli import not_cli, option
 from services.batching import Batcher, BatchSettings, Pending
 from services.worker_metrics import WorkerMetrics
+from services.zenoh_cli import zenoh_fields
 from services.zrpc import health_key, replica_key
 
 log = logging.getLogger("geact.worker")
@@ -53,20 +55,32 @@ SIDE_NICE = 19  # niceness of the thread computing stages off the action path (d
 
 @dataclass(frozen=True)
 class WorkerSettings:
-    kind: str
-    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
-    preset: Optional[str] = None
-    checkpoint: Optional[str] = None
-    seed: int = 0
-    worker_id: Optional[str] = None  # default: kind-host-pid-random
-    batch: BatchSettings = field(default_factory=BatchSettings)
-    torch_threads: int = 1  # 2-core dev machines are shared: do not let each worker take them all
-    device: str = "cpu"
-    runtime: str = "default"  # geact_server/runtime.py: how the model runs (compiled: torch.compile)
-    max_request_bytes: int = DEFAULT_MAX_BYTES
-    drain_timeout_s: float = 10.0
-    metrics_port: Optional[int] = None  # serve GET /metrics here (0: any free port); None: off
-    metrics_host: str = "127.0.0.1"
+    """`geact worker`'s options are these fields (geact_server/dataclass_cli.py: type, default, help;
+    `zenoh` and `batch` flattened into --connect/--listen/--mode and --max-batch/--max-wait-ms)."""
+
+    kind: str = option(help="worker kind", argument=True, choices=WORKER_KINDS)
+    zenoh: ZenohSettings = option(factory=lambda: ZenohSettings(connect=(DEFAULT_ENDPOINT,)), fields=zenoh_fields(
+        listen="Zenoh endpoint(s) to listen on, comma-separated (usually none)",
+        connect="Zenoh endpoint(s) to connect to, comma-separated"))
+    preset: Optional[str] = option(None, "preset with RANDOM weights (debug, small, sim, paper)")
+    checkpoint: Optional[str] = option(None, "checkpoint directory, or a training run's folder (its latest "
+                                       "checkpoint); default: the shipped checkpoints/sim", metavar="DIR")
+    seed: int = option(0, "weight seed for --preset")
+    worker_id: Optional[str] = option(None, "id in liveliness/replica keys (default kind-host-pid-random)")
+    batch: BatchSettings = field(default_factory=BatchSettings)  # its fields carry their own flags
+    # 2-core dev machines are shared: do not let each worker take them all
+    torch_threads: int = option(1, "torch threads of this worker", min=1, envvar="GEACT_TORCH_THREADS")
+    device: str = option("cpu", "torch device, e.g. cuda:0")
+    runtime: str = option("default", "how the model runs: eager, default (IDM K/V cache, grounding cache), "
+                          "compiled (torch.compile; ~1-2 min to start) (geact_server/runtime.py)")
+    max_request_bytes: int = not_cli(DEFAULT_MAX_BYTES, why="geact_proto's message cap (DEFAULT_MAX_BYTES, 256 MiB), "
+                                     "what the gateway's requests are built to; not a deployment choice")
+    drain_timeout_s: float = not_cli(10.0, why="a bound on shutdown (the watchdog exits 5 s after it), not a "
+                                     "tuning; under `geact serve` the launcher's --grace (5 s) ends a worker first")
+    metrics_port: Optional[int] = option(None, "serve this worker's Prometheus metrics on GET /metrics at this port "
+                                         "(0: any free port); off unless given", min=0, max=65535)
+    metrics_host: str = option("127.0.0.1", "bind address of --metrics-port")
+    log_level: str = option("info", "logging level: debug, info, warning, error")
 
     def __post_init__(self) -> None:
         if self.kind not in WORKER_STAGES:

@@ -55,6 +55,11 @@ def _teachers(items: list[str]) -> dict[str, str]:
     return out
 
 
+def _teacher_flags(teachers: dict[str, str]) -> list[str]:
+    """_teachers' inverse: {NAME: DIR} -> ['NAME=DIR', ...]."""
+    return [f"{name}={path}" for name, path in teachers.items()]
+
+
 # --help sections
 _COAE, _SVP, _RUN, _DATA = "Stage coae", "Stages svp and cotrain", "Logging and checkpoints", "Data"
 
@@ -93,7 +98,7 @@ class TrainConfig:
     lpips: Optional[str] = option(None, "local LPIPS weights folder", metavar="DIR", panel=_COAE)
     teachers: dict = option(factory=dict, help="frozen alignment teacher (a local model folder, or NAME=vlm: the "
                             "preset VLM's own vision tower); repeatable", flag="--teacher", metavar="NAME=DIR",
-                            cli_type=list[str], parse=_teachers, panel=_COAE)
+                            cli_type=list[str], parse=_teachers, unparse=_teacher_flags, panel=_COAE)
     p_goal: float = option(0.05, "svp: fraction of goal-frame samples (null-text tokens; App. B.3)",
                            min=0, max=1, panel=_SVP)
     adv_weight: float = option(0.1, "adversarial (PatchGAN) weight; 0 = off", min=0, panel=_COAE)

@@ -1,13 +1,17 @@
-"""Gateway settings: one frozen dataclass injected into the app factory (nothing read at import)."""
+"""Gateway settings: one frozen dataclass injected into the app factory (nothing read at import);
+its fields are `geact gateway`'s options (geact_server/dataclass_cli.py)."""
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional
 
 from geact_proto import DEFAULT_MAX_BYTES, Stage
-from geact_proto.zconfig import ZenohSettings
+from geact_proto.zconfig import DEFAULT_ENDPOINT, ZenohSettings
+
+from geact_server.dataclass_cli import not_cli, option
+from services.zenoh_cli import zenoh_fields
 
 TOKEN_ENV = "GEACT_API_TOKEN"
 
@@ -37,24 +41,60 @@ class StageTimeouts:
         return cls(seconds, seconds, seconds, seconds, decode if decode is not None else max(seconds, 30.0))
 
 
+def _uniform_seconds(t: StageTimeouts) -> float:
+    """--stage-timeout's value: the one timeout of StageTimeouts.uniform(seconds)."""
+    if t != StageTimeouts.uniform(t.grounding):
+        raise ValueError(f"--stage-timeout gives every stage one timeout (StageTimeouts.uniform), not {t}")
+    return t.grounding
+
+
+MIB = 1024 * 1024
+
+
 @dataclass(frozen=True)
 class GatewaySettings:
-    zenoh: ZenohSettings = field(default_factory=lambda: ZenohSettings(listen=("tcp/127.0.0.1:7447",)))
-    timeouts: StageTimeouts = field(default_factory=StageTimeouts)
-    api_token: Optional[str] = None  # bearer token; None = open (loopback default)
-    max_body_bytes: int = 32 * 1024 * 1024  # 3 raw views are 0.9 MB; 32 MB leaves room for PNGs
-    max_observation_bytes: int = DEFAULT_MAX_BYTES // 8
+    """`geact gateway`'s options are these fields (geact_server/dataclass_cli.py: type, default, help;
+    `zenoh` flattened into --zenoh-listen/--connect/--mode). create_app uses all but the last group,
+    which `geact gateway` uses to run it (services/cli.py)."""
+
+    zenoh: ZenohSettings = option(factory=lambda: ZenohSettings(listen=(DEFAULT_ENDPOINT,)), fields=zenoh_fields(
+        listen="Zenoh endpoint(s) to listen on, comma-separated", listen_flag="--zenoh-listen",
+        connect="Zenoh endpoint(s) to connect to, comma-separated, e.g. a router"))
+    timeouts: StageTimeouts = option(factory=StageTimeouts, help="seconds per stage hop before 503 (decode: at least "
+                                     "30)", flag="--stage-timeout", cli_type=float, parse=StageTimeouts.uniform,
+                                     unparse=_uniform_seconds, min=0.1)
+    api_token: Optional[str] = not_cli(None, why="a secret, so no flag (a flag shows in ps and in the launcher's "
+                                       f"state file): `geact gateway` reads {TOKEN_ENV}")  # None = open (loopback)
+    # 3 raw views are 0.9 MB; 32 MB leaves room for PNGs
+    max_body_bytes: int = option(32 * MIB, "request body cap in MiB (413 above)", flag="--max-body-mb", cli_type=float,
+                                 parse=lambda mib: int(mib * MIB), unparse=lambda n: n / MIB)
+    max_observation_bytes: int = not_cli(DEFAULT_MAX_BYTES // 8, why="a Zenoh-native observation's cap, set in code "
+                                         "from geact_proto's message cap; not a deployment choice so far")
     # Seconds from the request's headers to the end of its body before 408: a client that trickles
     # its body (slow-loris) is cut off instead of holding a connection and its buffers for ever.
     # 32 MiB over a 10 Mbit/s uplink takes ~27 s; a real robot sends ~1 MB.
-    body_timeout_s: float = 30.0
-    model_name: Optional[str] = None  # shown in /metadata until a worker reports its model
-    publish_actions: bool = True  # also put each chunk on the robot's action key
-    serve_observations: bool = True  # answer Zenoh-native observation puts
-    zenoh_threads: int = 64  # blocking gets run here: 8 robots x 2 parallel hops, with headroom
-    console_robots: int = 8  # GET /console keeps the latest request of this many robots; 0 = off
-    console_window_s: float = 60.0  # ... and their stage timings over this window (p50/p90)
-    futures_kept: int = 32  # predicted frames of this many recent chunks stay fetchable (~5 MB each)
+    body_timeout_s: float = option(30.0, "seconds a client may take to send its body (408 after; stops slow-loris "
+                                   "uploads)", flag="--body-timeout", min=0.1, max=3600)
+    model_name: Optional[str] = option(None, "model name until a worker reports one")  # shown in /metadata
+    publish_actions: bool = not_cli(True, why="for an app built in-process (create_app); a served gateway always "
+                                    "puts each chunk on the robot's action key")
+    serve_observations: bool = not_cli(True, why="for an app built in-process (create_app); a served gateway always "
+                                       "answers Zenoh-native observation puts")
+    zenoh_threads: int = not_cli(64, why="sized in code: blocking gets run here, 8 robots x 2 parallel hops with "
+                                 "headroom")
+    console_robots: int = option(8, "GET /console shows the latest request of this many robots; 0 turns the console "
+                                 "off", min=0)
+    console_window_s: float = not_cli(60.0, why="the console's p50/p90 window, a display choice set in code")
+    futures_kept: int = not_cli(32, why="predicted frames of this many recent chunks stay fetchable (~5 MB each): "
+                                "bounded memory, set in code")
+    # How `geact gateway` serves the app (not read by create_app).
+    http_host: str = option("127.0.0.1", "HTTP bind address (loopback by default)")
+    http_port: int = option(8000, "HTTP port")
+    openpi_port: Optional[int] = option(None, "also serve openpi clients (websocket, on --http-host) on this port; "
+                                        "off unless given", min=0, max=65535)
+    drain_timeout_s: float = option(2.0, "on SIGTERM: seconds to finish the requests in flight (new ones get 503) "
+                                    "before answering the rest with 503", flag="--drain-timeout", min=0.0)
+    log_level: str = option("info", "logging level: debug, info, warning, error")
 
     def __post_init__(self) -> None:
         if self.max_body_bytes < 1024:

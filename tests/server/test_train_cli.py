@@ -11,7 +11,7 @@ import typer
 from typer.testing import CliRunner
 
 import geact_server.training.loop as loop
-from geact_server.dataclass_cli import cli_fields, not_cli, option, typer_command
+from geact_server.dataclass_cli import cli_fields, not_cli, option, parse_argv, to_argv, typer_command, walk
 from geact_server.training import TrainConfig
 from geact_server.training.cli import register, train
 
@@ -180,3 +180,41 @@ def test_config_errors_are_reported_not_raised(parsed):
     r, cfg = parsed("svp", "--data", "/d", "--out", "/o", "--init-dcae", "/dcae")
     assert r.exit_code == 2 and cfg is None
     assert "error: TrainConfig.init_dcae: only for stage coae, got stage 'svp'" in r.output
+
+
+# Non-default values in every field that has a flag, over the two (--init and --init-dcae exclude each other).
+# An explicit --warmup: a capped default would add a note that the (explicit) parsed-back warmup does not.
+ROUND_TRIP = [
+    TrainConfig(stage="cotrain", data=["/d1", "/d2"], out="/o", preset="debug", init="/pretrained", steps=300, batch=4,
+                lr=5e-4, warmup=20, cooldown=0.2, bf16=True, seed=3, variant="e2e-pt", log_every=7, ckpt_every=100,
+                ckpt_minutes=4.5, resume=True, zero1=False, embodiment="aloha", latent_cache="/cache", lpips="/lp",
+                teachers={"siglip2": "vlm", "dino": "/m/dino"}, p_goal=0.1, adv_weight=0.0, colour_weight=0.5,
+                workers=2, keep_decoded=3, keep_checkpoints=5, latent_stats_samples=8, progress=False,
+                dcae_transfer="copy"),
+    TrainConfig(stage="coae", data=["/d"], out="/o2", init_dcae="/dcae", zero1=True, cooldown=30, steps=100, warmup=5),
+]
+
+
+def test_every_field_nested_included_has_a_flag_or_a_reason():
+    names = {f.name for f in cli_fields(TrainConfig)}
+    assert names == set(_params())
+    for e in walk(TrainConfig):
+        if e.is_cli:
+            assert e.meta.get("help") and "__".join(e.path) in names, e.label
+        else:
+            assert e.meta.get("why"), f"{e.label}: not_cli without a reason"
+
+
+@pytest.mark.parametrize("cfg", ROUND_TRIP, ids=["cotrain", "coae"])
+def test_config_to_argv_parses_back(parsed, cfg):
+    argv = to_argv(cfg)
+    assert parse_argv(TrainConfig, argv) == cfg
+    r, got = parsed(*argv)
+    assert r.exit_code == 0, r.output
+    assert asdict(got) == asdict(cfg)
+
+
+def test_the_round_trip_sets_every_flag():
+    written = {a for cfg in ROUND_TRIP for a in to_argv(cfg)}
+    for f in cli_fields(TrainConfig):
+        assert not f.decls or set(f.decls[0].split("/")) & written, f.name
