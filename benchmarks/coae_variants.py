@@ -2,8 +2,8 @@
 7 stages at full resolution) against the `sim` layout (8x8 space-to-depth, 4 stages), with and
 without the adversarial term (issue: "make the sim CoAE cheap to train ... measure each choice").
 
-Every variant trains on the same real frames of a recorded dataset with the stage's own loss
-(`CoAEStage`: MSE, plus the PatchGAN hinge term when adversarial). Step times are taken in
+Every variant trains on the same real frames of a recorded dataset with the phase's own loss
+(`CoAEPhase`: MSE, plus the PatchGAN hinge term when adversarial). Step times are taken in
 interleaved rounds (A B C A B C ...) so machine noise hits all variants alike; with `--seconds T`
 each variant then trains for T seconds of wall time and is scored by PSNR on held-out frames, and
 `--png` writes the held-out frames above each variant's reconstruction.
@@ -40,23 +40,23 @@ def frames_of(data: str, n: int, seed: int) -> torch.Tensor:
 
 def build(variant: str):
     from geact_server.policy import Policy
-    from geact_server.training.phases import CoAEStage
+    from geact_server.training.phases import CoAEPhase
 
     preset, adv = VARIANTS[variant]
     torch.manual_seed(0)
     policy = Policy.from_preset(preset, components=("coae",))
-    stage = CoAEStage(policy, adv_weight=adv, disc_channels=min(32, policy.cfg.coae.block_out_channels[1] * 2))
-    opts = {k: torch.optim.AdamW(ps, lr=5e-4) for k, ps in stage.param_groups().items()}
-    return policy, stage, opts
+    phase = CoAEPhase(policy, adv_weight=adv, disc_channels=min(32, policy.cfg.coae.block_out_channels[1] * 2))
+    opts = {k: torch.optim.AdamW(ps, lr=5e-4) for k, ps in phase.param_groups().items()}
+    return policy, phase, opts
 
 
-def step(stage, opts, batch: torch.Tensor) -> float:
+def step(phase, opts, batch: torch.Tensor) -> float:
     from contextlib import nullcontext
 
     t0 = time.perf_counter()
     for o in opts.values():
         o.zero_grad(set_to_none=True)
-    stage.backward({"frames": batch}, nullcontext)
+    phase.backward({"frames": batch}, nullcontext)
     for o in opts.values():
         o.step()
     return time.perf_counter() - t0
@@ -106,11 +106,11 @@ def main() -> None:
     recon = {}
     if a.seconds > 0:
         for n in names:
-            policy, stage, opts = built[n]
+            policy, phase, opts = built[n]
             t_end, k = time.monotonic() + a.seconds, 0
             while time.monotonic() < t_end:
                 i = (k * a.batch) % len(train_frames)
-                step(stage, opts, train_frames[i:i + a.batch])
+                step(phase, opts, train_frames[i:i + a.batch])
                 k += 1
             out[n]["train_steps"] = k + 1 + a.rounds
             out[n]["heldout_psnr_db"], recon[n] = (round(v, 2) if isinstance(v, float) else v

@@ -5,7 +5,7 @@ package imports them all, so no package below it imports one above (the import-l
 in pyproject.toml check it):
 
     geact models | bench | demo          geact_server/cli.py
-    geact train STAGE                    geact_server/training/cli.py
+    geact train PHASE                    geact_server/training/cli.py
     geact toy                            geact_server/toy/cli.py
     geact serve | worker | gateway       services/cli.py
     geact recipe NAME                    recipes/cli.py

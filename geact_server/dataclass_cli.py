@@ -5,7 +5,7 @@ field's metadata, written with `option(...)` (or `not_cli(why=...)` for a field 
 
     @dataclass
     class TrainConfig:
-        stage: str = option(help="phase to train", argument=True, choices=STAGES)
+        phase: str = option(help="phase to train", argument=True, choices=PHASES)
         steps: int = option(1000, "optimizer steps", min=1)
         teachers: dict = option(factory=dict, help="...", flag="--teacher", cli_type=list[str], parse=_teachers)
 

@@ -35,7 +35,7 @@ def _component(comp: str, cfg: PolicyConfig) -> nn.Module:
     if comp == "coae":
         from geact_server.models.coae import CoAE
         module = CoAE(cfg.coae)
-        module.requires_grad_(False)  # frozen after its own stage (App. B.5)
+        module.requires_grad_(False)  # frozen after its own phase (App. B.5)
         return module
     if comp == "vlm":
         from geact_server.models.vlm import build_grounding

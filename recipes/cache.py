@@ -1,4 +1,4 @@
-"""`python -m recipes.cache`: build the latent cache of a trained CoAE once, before the stages
+"""`python -m recipes.cache`: build the latent cache of a trained CoAE once, before the phases
 that read it run side by side (two trainers building the same cache would race)."""
 
 from __future__ import annotations

@@ -55,7 +55,7 @@ def export(run: Path, out: Path, dtype: torch.dtype = torch.float16) -> Path:
     return out
 
 
-def _stage_summary(run: Path) -> dict:
+def _phase_summary(run: Path) -> dict:
     log = run / "log.jsonl"
     if not log.is_file():
         return {}
@@ -80,9 +80,9 @@ def recipe_command(out: Path, state: dict) -> str:
         cmd += f" --init {cfg['init']}"
     if state.get("data_from"):
         cmd += f" --data-from {state['data_from']}"
-    for stage in ("coae", "svp", "idm", "cotrain"):
-        if cfg[stage]["steps"] != base[stage]["steps"]:
-            cmd += f" --steps {stage}={cfg[stage]['steps']}"
+    for phase in ("coae", "svp", "idm", "cotrain"):
+        if cfg[phase]["steps"] != base[phase]["steps"]:
+            cmd += f" --steps {phase}={cfg[phase]['steps']}"
     return cmd
 
 
@@ -111,16 +111,16 @@ def write_model_card(out: Path, state: dict) -> Path:
     lines += ["", "Evaluation seeds start at "
               f"{cfg['eval_seed']} and stay below the recording range (robot_client/seeds.py).", "",
               "## Training", "",
-              "| stage | steps | batch | lr | warmup | wall time | final loss (mean of last 10 logs) |",
+              "| phase | steps | batch | lr | warmup | wall time | final loss (mean of last 10 logs) |",
               "|---|---|---|---|---|---|---|"]
     done = state.get("done", {})
-    for stage in ("coae", "svp", "idm", "cotrain"):
-        if stage == "coae" and cfg.get("init"):
+    for phase in ("coae", "svp", "idm", "cotrain"):
+        if phase == "coae" and cfg.get("init"):
             lines.append(f"| coae | kept from `{cfg['init']}` | | | | | |")
             continue
-        run, summ = cfg[stage], _stage_summary(out / stage)
-        wall = done.get("svp+idm" if stage in ("svp", "idm") else stage, {}).get("seconds")
-        lines.append(f"| {stage} | {summ.get('steps', run['steps'])} | {run['batch']} | {run['lr']} | "
+        run, summ = cfg[phase], _phase_summary(out / phase)
+        wall = done.get("svp+idm" if phase in ("svp", "idm") else phase, {}).get("seconds")
+        lines.append(f"| {phase} | {summ.get('steps', run['steps'])} | {run['batch']} | {run['lr']} | "
                      f"{run['warmup']} | "
                      f"{_mins(wall)} | {summ.get('final_loss_mean_last10', '-')} |")
     total = sum(v.get("seconds", 0) for v in done.values())

@@ -1,5 +1,5 @@
 """`geact recipe NAME --out DIR [--resume] [--tasks ...] [--device cpu|cuda] [--only STEP ...]
-[--init CHECKPOINT] [--data-from RUN] [--steps STAGE=N ...]`."""
+[--init CHECKPOINT] [--data-from RUN] [--steps PHASE=N ...]`."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ def register(app: typer.Typer) -> None:
                                                              "`continue` defaults to checkpoints/sim)"),
                data_from: Optional[Path] = typer.Option(None, help="train on this finished run's recordings "
                                                                   "and latent cache instead of recording"),
-               steps: Optional[list[str]] = typer.Option(None, "--steps", help="STAGE=N: train a stage (coae, "
+               steps: Optional[list[str]] = typer.Option(None, "--steps", help="PHASE=N: train a phase (coae, "
                                                                               "svp, idm, cotrain) N steps")) -> None:
         """Record demonstrations, train coae -> svp || idm -> cotrain (KASO), export, evaluate."""
         import dataclasses
@@ -60,12 +60,12 @@ def register(app: typer.Typer) -> None:
                 raise typer.BadParameter(str(e), param_hint="--init") from None
             cfg = dataclasses.replace(cfg, init=str(init))
         for item in steps or []:
-            stage, _, n = item.partition("=")
-            if stage not in ("coae", "svp", "idm", "cotrain") or not n.isdigit() or int(n) < 1:
-                raise typer.BadParameter(f"expected STAGE=N with STAGE one of coae, svp, idm, cotrain and N >= 1, "
+            phase, _, n = item.partition("=")
+            if phase not in ("coae", "svp", "idm", "cotrain") or not n.isdigit() or int(n) < 1:
+                raise typer.BadParameter(f"expected PHASE=N with PHASE one of coae, svp, idm, cotrain and N >= 1, "
                                          f"got {item!r}", param_hint="--steps")
-            run = getattr(cfg, stage)
-            cfg = dataclasses.replace(cfg, **{stage: dataclasses.replace(run, steps=int(n),
+            run = getattr(cfg, phase)
+            cfg = dataclasses.replace(cfg, **{phase: dataclasses.replace(run, steps=int(n),
                                                                          warmup=min(run.warmup, int(n)))})
         try:
             state = RecipeRun(cfg, out, resume=resume, device=device, data_from=data_from).run(only=list(only or []))

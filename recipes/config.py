@@ -1,5 +1,5 @@
 """What a recipe does, as one frozen config per named recipe: which tasks to record and how many
-demonstrations, then the steps, batch and learning rate of every training stage, then how to
+demonstrations, then the steps, batch and learning rate of every training phase, then how to
 evaluate. `geact recipe NAME` runs one (recipes/run.py); the numbers are measured choices for a
 2-core CPU (docs/recipe.md says how each was chosen and what it costs).
 """
@@ -15,8 +15,8 @@ PICK_TASKS = tuple(f"pick-{c}-cube-{a}" for a in ("left", "right") for c in ("re
 
 
 @dataclass(frozen=True)
-class StageRun:
-    """One `geact train STAGE` invocation. The paper's learning-rate schedules (App. B: 5k-20k step
+class PhaseRun:
+    """One `geact train PHASE` invocation. The paper's learning-rate schedules (App. B: 5k-20k step
     warmups at 1e-4) are sized for 20k-step GPU runs and leave a few-thousand-step CPU run in its
     warmup; these are ours, measured on the sim data."""
 
@@ -27,8 +27,8 @@ class StageRun:
     extra: tuple[str, ...] = ()  # further `geact train` flags, e.g. ("--adv-weight", "0")
 
     def __post_init__(self) -> None:
-        require(self.steps >= 1 and self.batch >= 1, "StageRun", "steps/batch", ">= 1", (self.steps, self.batch))
-        require(self.lr > 0 and 0 <= self.warmup <= self.steps, "StageRun", "lr/warmup",
+        require(self.steps >= 1 and self.batch >= 1, "PhaseRun", "steps/batch", ">= 1", (self.steps, self.batch))
+        require(self.lr > 0 and 0 <= self.warmup <= self.steps, "PhaseRun", "lr/warmup",
                 "lr > 0 and 0 <= warmup <= steps", (self.lr, self.warmup))
 
 
@@ -38,10 +38,10 @@ class RecipeConfig:
     preset: str  # the PolicyConfig preset trained
     tasks: tuple[str, ...]
     episodes: int  # demonstrations recorded per task
-    coae: StageRun
-    svp: StageRun
-    idm: StageRun
-    cotrain: StageRun
+    coae: PhaseRun
+    svp: PhaseRun
+    idm: PhaseRun
+    cotrain: PhaseRun
     variant: str = "kaso"  # cotrain arm (kaso | e2e-pt | e2e)
     eval_suite: str = "pick"
     eval_episodes: int = 20  # per task, on seeds 0.. (recording uses seeds >= RECORD_SEED_BASE)
@@ -70,18 +70,18 @@ _NO_ADV = ("--adv-weight", "0", "--colour-weight", "1.0")
 RECIPES: Registry[RecipeConfig] = Registry("recipe")
 RECIPES.register("sim", RecipeConfig(
     name="sim", preset="sim", tasks=PICK_TASKS, episodes=60,
-    coae=StageRun(steps=1500, batch=8, lr=5e-4, warmup=100, extra=_NO_ADV),
-    svp=StageRun(steps=800, batch=8, lr=3e-4, warmup=100),
-    idm=StageRun(steps=5000, batch=16, lr=3e-4, warmup=200),
-    cotrain=StageRun(steps=150, batch=8, lr=1e-4, warmup=10),
+    coae=PhaseRun(steps=1500, batch=8, lr=5e-4, warmup=100, extra=_NO_ADV),
+    svp=PhaseRun(steps=800, batch=8, lr=3e-4, warmup=100),
+    idm=PhaseRun(steps=5000, batch=16, lr=3e-4, warmup=200),
+    cotrain=PhaseRun(steps=150, batch=8, lr=1e-4, warmup=10),
 ))
-# Fits one working session on 2 cores with time to spare; same stages, fewer demonstrations and steps.
+# Fits one working session on 2 cores with time to spare; same phases, fewer demonstrations and steps.
 RECIPES.register("quick", RecipeConfig(
     name="quick", preset="sim", tasks=PICK_TASKS, episodes=30,
-    coae=StageRun(steps=800, batch=8, lr=5e-4, warmup=50, extra=_NO_ADV),
-    svp=StageRun(steps=1200, batch=8, lr=3e-4, warmup=50),
-    idm=StageRun(steps=3000, batch=16, lr=3e-4, warmup=100),
-    cotrain=StageRun(steps=100, batch=8, lr=1e-4, warmup=10),
+    coae=PhaseRun(steps=800, batch=8, lr=5e-4, warmup=50, extra=_NO_ADV),
+    svp=PhaseRun(steps=1200, batch=8, lr=3e-4, warmup=50),
+    idm=PhaseRun(steps=3000, batch=16, lr=3e-4, warmup=100),
+    cotrain=PhaseRun(steps=100, batch=8, lr=1e-4, warmup=10),
     eval_episodes=10,
 ))
 # Continues the shipped checkpoint (`--init` names another): twice the demonstrations (the first 60 per
@@ -89,17 +89,17 @@ RECIPES.register("quick", RecipeConfig(
 # the IDM trained on, then KASO. Sized so it fits one working session beside the first recording.
 RECIPES.register("continue", RecipeConfig(
     name="continue", preset="sim", tasks=PICK_TASKS, episodes=120, init="checkpoints/sim",
-    coae=StageRun(steps=1, batch=1, lr=1e-4, warmup=0),  # unused: the CoAE comes from `init`
-    svp=StageRun(steps=1000, batch=8, lr=3e-4, warmup=50),
-    idm=StageRun(steps=6000, batch=16, lr=3e-4, warmup=100),
-    cotrain=StageRun(steps=100, batch=8, lr=1e-4, warmup=10),
+    coae=PhaseRun(steps=1, batch=1, lr=1e-4, warmup=0),  # unused: the CoAE comes from `init`
+    svp=PhaseRun(steps=1000, batch=8, lr=3e-4, warmup=50),
+    idm=PhaseRun(steps=6000, batch=16, lr=3e-4, warmup=100),
+    cotrain=PhaseRun(steps=100, batch=8, lr=1e-4, warmup=10),
 ))
 # The test suite's: every step of the real recipe on tiny models and two short episodes, in seconds.
 RECIPES.register("debug", RecipeConfig(
     name="debug", preset="debug", tasks=("pick-red-cube-left",), episodes=2,
-    coae=StageRun(steps=2, batch=2, lr=1e-3, warmup=1, extra=_NO_ADV + ("--latent-stats-samples", "8")),
-    svp=StageRun(steps=2, batch=2, lr=1e-3, warmup=1),
-    idm=StageRun(steps=2, batch=2, lr=1e-3, warmup=1),
-    cotrain=StageRun(steps=1, batch=2, lr=1e-3, warmup=0),
+    coae=PhaseRun(steps=2, batch=2, lr=1e-3, warmup=1, extra=_NO_ADV + ("--latent-stats-samples", "8")),
+    svp=PhaseRun(steps=2, batch=2, lr=1e-3, warmup=1),
+    idm=PhaseRun(steps=2, batch=2, lr=1e-3, warmup=1),
+    cotrain=PhaseRun(steps=1, batch=2, lr=1e-3, warmup=0),
     eval_episodes=1, jobs=1,
 ))

@@ -1,4 +1,4 @@
-"""`geact recipe NAME --out DIR`: record demonstrations, train every stage, export, evaluate.
+"""`geact recipe NAME --out DIR`: record demonstrations, train every phase, export, evaluate.
 
     <out>/recipe.json          the config, each finished step's wall time, the recording seeds
     <out>/logs/<step>.log      every child's stdout/stderr
@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
 
-from recipes.config import RecipeConfig, StageRun
+from recipes.config import PhaseRun, RecipeConfig
 
 STEPS = ("record", "coae", "cache", "svp+idm", "merge", "cotrain", "export", "eval")
 
@@ -218,11 +218,11 @@ class RecipeRun:
                                    .get("episodes", []) for t in self.cfg.tasks}
         self.save_state(state)
 
-    def train_argv(self, stage: str, run: StageRun, init: Optional[Path], cache: Optional[Path],
+    def train_argv(self, phase: str, run: PhaseRun, init: Optional[Path], cache: Optional[Path],
                    out: Optional[Path] = None, variant: Optional[str] = None) -> list[str]:
-        """`geact train STAGE ...` into `out` (default <out>/<stage>), resuming it when it has a checkpoint."""
-        out = out or self.out / stage
-        argv = [sys.executable, "-m", "geact_cli", "train", stage, "--preset", self.cfg.preset,
+        """`geact train PHASE ...` into `out` (default <out>/<phase>), resuming it when it has a checkpoint."""
+        out = out or self.out / phase
+        argv = [sys.executable, "-m", "geact_cli", "train", phase, "--preset", self.cfg.preset,
                 "--out", str(out), "--steps", str(run.steps), "--batch", str(run.batch), "--lr", str(run.lr),
                 "--warmup", str(run.warmup), "--no-progress", "--log-every", "10", "--ckpt-every", "100000",
                 "--ckpt-minutes", "4", *run.extra]
@@ -232,17 +232,17 @@ class RecipeRun:
             argv += ["--init", str(init)]
         if cache is not None:
             argv += ["--latent-cache", str(cache)]
-        if stage == "cotrain":
+        if phase == "cotrain":
             argv += ["--variant", variant or self.cfg.variant]
         if (out / "latest.json").is_file():
             argv.append("--resume")
         return argv
 
-    def train(self, stages: list[tuple[str, StageRun, Optional[Path], Optional[Path]]], bar) -> None:
-        threads = max(1, 2 // len(stages))
+    def train(self, phases: list[tuple[str, PhaseRun, Optional[Path], Optional[Path]]], bar) -> None:
+        threads = max(1, 2 // len(phases))
         kids = [self.spawn(s, self.train_argv(s, run, init, cache), threads=threads,
                            progress=train_progress(self.out / s / "log.jsonl", run.steps))
-                for s, run, init, cache in stages]
+                for s, run, init, cache in phases]
         self.wait(kids, bar)
 
     def step_cache(self, bar) -> None:

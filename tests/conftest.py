@@ -28,7 +28,7 @@ def pytest_configure(config):
 
 def pytest_collection_modifyitems(config, items):
     """`gpu` tests skip without CUDA; `slow` tests (long sweeps, e.g. the 20-seed expert sweep and
-    the second DDP stage) run only with `-m slow` or GEACT_SLOW=1, keeping `make test` short."""
+    the second DDP phase) run only with `-m slow` or GEACT_SLOW=1, keeping `make test` short."""
     try:
         import torch
         has_gpu = torch.cuda.is_available()

@@ -11,9 +11,9 @@ an optional CoAE latent cache. Reads episodes with the one LeRobot reader in `ge
 
 from geact_server.data.cache import LatentCache, coae_hash
 from geact_server.data.dataset import ResumableSampler, TrainingData, collate
-from geact_server.data.samples import STAGES, NoUsableSamples, SampleConfig, clip_end, sample_indices
+from geact_server.data.samples import PHASES, NoUsableSamples, SampleConfig, clip_end, sample_indices
 from geact_server.data.source import Source, open_sources
 from geact_server.data.stats import compute_norm_stats
 
-__all__ = ["LatentCache", "NoUsableSamples", "ResumableSampler", "STAGES", "SampleConfig", "Source", "TrainingData",
+__all__ = ["LatentCache", "NoUsableSamples", "ResumableSampler", "PHASES", "SampleConfig", "Source", "TrainingData",
            "clip_end", "coae_hash", "collate", "compute_norm_stats", "open_sources", "sample_indices"]

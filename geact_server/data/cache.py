@@ -1,5 +1,5 @@
 """Latent cache: frames pre-encoded by the frozen CoAE (App. B.5: CoAE stays frozen after its
-own stage), so SVP / IDM / cotrain read latents instead of decoding and encoding video.
+own phase), so SVP / IDM / cotrain read latents instead of decoding and encoding video.
 
     <root>/<coae sha256[:16]>/meta.json                 {"format", "coae_sha256", "sources": {...}}
     <root>/<coae sha256[:16]>/<source key>/ep000000.safetensors   view -> float32 [T, N, C]

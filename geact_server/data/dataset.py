@@ -43,19 +43,19 @@ def position_seed(seed: int, position: int, stream: int = 0) -> int:
 class TrainingData(torch.utils.data.Dataset):
     """Keys are (row, position) pairs from ResumableSampler. A sample is a dict:
 
-    frames uint8 [V, F, 256, 384, 3] (F = 7; 1 for stage coae) in the embodiment's view order, or
+    frames uint8 [V, F, 256, 384, 3] (F = 7; 1 for phase coae) in the embodiment's view order, or
     latents [V, F, N, C] when a LatentCache is given; actions [54, 32] standardized and
     zero-padded; state [32]; dim_mask bool [32]; embodiment long; instruction str ("" if none);
     frame_index long [F]; seed long (per-sample noise seed).
     """
 
-    def __init__(self, sources: Sequence, stage: str, schedule: ScheduleConfig, norm: dict[str, NormStats],
+    def __init__(self, sources: Sequence, phase: str, schedule: ScheduleConfig, norm: dict[str, NormStats],
                  embodiments: Sequence[str], seed: int = 0, cfg: SampleConfig = SampleConfig(),
                  latent_cache=None, keep_decoded: int = 0):
-        self.sources, self.stage, self.schedule, self.cfg = list(sources), stage, schedule, cfg
+        self.sources, self.phase, self.schedule, self.cfg = list(sources), phase, schedule, cfg
         self.norm, self.embodiments, self.seed = norm, tuple(embodiments), int(seed)
         self.cache, self.keep_decoded = latent_cache, keep_decoded
-        self.index = build_index(self.sources, stage, cfg, schedule)  # [M, 4]
+        self.index = build_index(self.sources, phase, cfg, schedule)  # [M, 4]
         self._decoded: OrderedDict = OrderedDict()
         for s in self.sources:
             if s.embodiment not in self.embodiments:
@@ -83,7 +83,7 @@ class TrainingData(torch.utils.data.Dataset):
         """Indices of the sample (no decoding): what the tests check against eq. 6."""
         si, e, f0, seg = (int(v) for v in self.index[row])
         ds = self.sources[si].ds
-        if self.stage == "coae":
+        if self.phase == "coae":
             return {"source": si, "episode": e, "f0": f0, "frames": [f0], "clip_len": 0, "segment": seg}
         rng = np.random.default_rng([self.seed, int(position), 1])  # clip-end jitter stream
         segs = sorted(ds.segments(e), key=lambda s: s.start)
@@ -103,17 +103,17 @@ class TrainingData(torch.utils.data.Dataset):
                   "dim_mask": dim_mask(src.embodiment), "instruction": p.get("instruction", ""),
                   "frame_index": torch.tensor(p["frames"]), "seed": torch.tensor(position_seed(self.seed, position)),
                   "position": torch.tensor(int(position))}
-        if self.cache is not None and self.stage != "coae":
+        if self.cache is not None and self.phase != "coae":
             sample["latents"] = torch.stack([self.cache.get(p["source"], p["episode"], v, p["frames"])
                                              for v in spec.views])  # [V, F, N, C]
-            if self.stage in ("svp", "cotrain"):  # the VLM still sees the head frame
+            if self.phase in ("svp", "cotrain"):  # the VLM still sees the head frame
                 sample["head"] = self._frames(p["source"], p["episode"], spec.views[0], [p["f0"]])[0]
         else:
             sample["frames"] = torch.stack([self._frames(p["source"], p["episode"], v, p["frames"])
                                             for v in spec.views])  # [V, F, H, W, 3]
         d = self.schedule.horizon + self.schedule.n_sparse
         actions, state = torch.zeros(d, norm.action_mean.numel()), torch.zeros(norm.state_mean.numel())
-        has_actions = ds.has_action and self.stage != "coae"
+        has_actions = ds.has_action and self.phase != "coae"
         if ds.has_state:
             state[: spec.dof] = torch.from_numpy(ds.state(p["episode"])[p["f0"]])
         if has_actions:

@@ -20,13 +20,13 @@ from geact_proto.dataset import Segment
 from geact_server.schedule import ScheduleConfig, frame_schedule
 from geact_server.validation import require
 
-STAGES = ("coae", "svp", "idm", "cotrain")
-# what each stage's samples need from an episode
-STAGE_NEEDS = {"coae": (), "svp": ("instructions",), "idm": ("actions",), "cotrain": ("instructions", "actions")}
+PHASES = ("coae", "svp", "idm", "cotrain")
+# what each phase's samples need from an episode
+PHASE_NEEDS = {"coae": (), "svp": ("instructions",), "idm": ("actions",), "cotrain": ("instructions", "actions")}
 
 
 class NoUsableSamples(ValueError):
-    """A stage found no episode it can train on (e.g. SVP on a dataset without instructions)."""
+    """A phase found no episode it can train on (e.g. SVP on a dataset without instructions)."""
 
 
 @dataclass(frozen=True)
@@ -81,41 +81,41 @@ def segment_of(segments: Sequence[Segment], f: int) -> Optional[int]:
     return None
 
 
-def episode_items(length: int, segments: Sequence[Segment], stage: str, cfg: SampleConfig,
+def episode_items(length: int, segments: Sequence[Segment], phase: str, cfg: SampleConfig,
                   schedule: ScheduleConfig) -> list[tuple[int, int]]:
-    """(f0, segment index or -1) candidates of one episode for a stage."""
-    last_f0 = length - 1 - min_clip(schedule) if stage != "coae" else length - 1
+    """(f0, segment index or -1) candidates of one episode for a phase."""
+    last_f0 = length - 1 - min_clip(schedule) if phase != "coae" else length - 1
     out = []
     for f0 in range(0, last_f0 + 1, cfg.stride):
         seg = segment_of(segments, f0)
-        if "instructions" in STAGE_NEEDS[stage] and seg is None:
+        if "instructions" in PHASE_NEEDS[phase] and seg is None:
             continue
         out.append((f0, -1 if seg is None else seg))
     return out
 
 
-def build_index(sources, stage: str, cfg: SampleConfig, schedule: ScheduleConfig) -> np.ndarray:
+def build_index(sources, phase: str, cfg: SampleConfig, schedule: ScheduleConfig) -> np.ndarray:
     """int64 [M, 4] rows (source, episode, f0, segment or -1); raises NoUsableSamples naming why."""
-    require(stage in STAGES, "build_index", "stage", f"one of {STAGES}", stage)
-    needs = STAGE_NEEDS[stage]
+    require(phase in PHASES, "build_index", "phase", f"one of {PHASES}", phase)
+    needs = PHASE_NEEDS[phase]
     rows, why = [], []
     for si, src in enumerate(sources):
         ds = src.ds
         if "actions" in needs and not ds.has_action:
-            why.append(f"{ds.root}: no '{'action'}' feature (stage {stage} needs recorded actions)")
+            why.append(f"{ds.root}: no '{'action'}' feature (phase {phase} needs recorded actions)")
             continue
         n_lang = n_short = 0
         for e in range(len(ds)):
             segs = sorted(ds.segments(e), key=lambda s: s.start)
             n_lang += bool(segs)
-            items = episode_items(ds.length(e), segs, stage, cfg, schedule)
-            n_short += stage != "coae" and ds.length(e) < min_clip(schedule) + 1
+            items = episode_items(ds.length(e), segs, phase, cfg, schedule)
+            n_short += phase != "coae" and ds.length(e) < min_clip(schedule) + 1
             rows.extend((si, e, f0, seg) for f0, seg in items)
         if "instructions" in needs and n_lang == 0:
-            why.append(f"{ds.root}: 0 of {len(ds)} episodes have instruction segments (stage {stage} needs them)")
+            why.append(f"{ds.root}: 0 of {len(ds)} episodes have instruction segments (phase {phase} needs them)")
         if n_short:  # only said when it is (part of) the reason
             why.append(f"{ds.root}: {n_short} of {len(ds)} episodes are shorter than {min_clip(schedule) + 1} frames "
                        f"and cannot hold a clip")
     if not rows:
-        raise NoUsableSamples(f"stage {stage!r}: no usable samples. " + "; ".join(why))
+        raise NoUsableSamples(f"phase {phase!r}: no usable samples. " + "; ".join(why))
     return np.asarray(rows, dtype=np.int64)

@@ -7,6 +7,6 @@
     cli.py     `geact train ...` (register(app))
 """
 
-from geact_server.training.loop import STAGE_DEFAULTS, TrainConfig, Trainer, train
+from geact_server.training.loop import PHASE_DEFAULTS, TrainConfig, Trainer, train
 
-__all__ = ["STAGE_DEFAULTS", "TrainConfig", "Trainer", "train"]
+__all__ = ["PHASE_DEFAULTS", "TrainConfig", "Trainer", "train"]

@@ -1,4 +1,4 @@
-"""The training loop shared by all phases: data -> stage.backward -> (all-reduce) -> clip -> AdamW,
+"""The training loop shared by all phases: data -> phase.backward -> (all-reduce) -> clip -> AdamW,
 a JSONL log of every loss term, a progress bar, periodic checkpoints and exact resume.
 
     <out>/log.jsonl                         one line per logged step
@@ -25,23 +25,23 @@ import torch.distributed as dist
 
 from geact_server.checkpoint import latest_checkpoint
 from geact_server.data import LatentCache, ResumableSampler, TrainingData, collate, compute_norm_stats, open_sources
-from geact_server.data.samples import STAGES, SampleConfig
+from geact_server.data.samples import PHASES, SampleConfig
 from geact_server.dataclass_cli import option
 from geact_server.models.coae_transfer import TRANSFER_INITS
 from geact_server.normalization import NormStats
 from geact_server.objectives.kaso import VARIANTS
 from geact_server.policy import Policy
 from geact_server.training.optim import GRAD_CLIP, build_optimizer, cooldown_steps, lr_at, set_lr
-from geact_server.training.phases import STAGE_CLASSES, CoAEStage, compute_latent_stats
+from geact_server.training.phases import PHASE_CLASSES, CoAEPhase, compute_latent_stats
 from geact_server.training.state import load_train_state, module_state, optimizer_load, restore_rng, save_train_state
 
 # Paper recipes (App. B.3-B.5); CoAE's are not given in the paper (ours).
-STAGE_DEFAULTS = {"coae": dict(batch=8, lr=1e-4, warmup=1000), "svp": dict(batch=8, lr=1e-4, warmup=20_000),
+PHASE_DEFAULTS = {"coae": dict(batch=8, lr=1e-4, warmup=1000), "svp": dict(batch=8, lr=1e-4, warmup=20_000),
                   "idm": dict(batch=16, lr=1e-4, warmup=5_000), "cotrain": dict(batch=16, lr=1e-4, warmup=5_000)}
 NEEDS_VLM = ("svp", "cotrain")
 # App. B.3: the SVP's rate is "decayed linearly to zero at the end of pretraining"; the paper gives no
 # length, ours is the last 10% of the run (--cooldown; docs/training.md, "Paper fidelity").
-STAGE_COOLDOWN = {"svp": 0.1}
+PHASE_COOLDOWN = {"svp": 0.1}
 
 
 def _teachers(items: list[str]) -> dict[str, str]:
@@ -56,7 +56,7 @@ def _teachers(items: list[str]) -> dict[str, str]:
 
 
 # --help sections
-_COAE, _SVP, _RUN, _DATA = "Stage coae", "Stages svp and cotrain", "Logging and checkpoints", "Data"
+_COAE, _SVP, _RUN, _DATA = "Phase coae", "Phases svp and cotrain", "Logging and checkpoints", "Data"
 
 
 @dataclass
@@ -64,7 +64,7 @@ class TrainConfig:
     """One training run. Each field is a `geact train` option (geact_server/dataclass_cli.py): its type,
     default and the help below are the flag's; a new field is a new flag."""
 
-    stage: str = option(help="phase to train", argument=True, choices=STAGES)
+    phase: str = option(help="phase to train", argument=True, choices=PHASES)
     data: list[str] = option(help="LeRobot v3 dataset folder (repeat for several sources)", metavar="DIR")
     out: str = option(help="output folder (log.jsonl, checkpoints/, latest.json)", metavar="DIR")
     preset: str = option("small", "policy preset: paper, small, sim, debug")
@@ -88,7 +88,7 @@ class TrainConfig:
     zero1: Optional[bool] = option(None, "ZeRO-1 sharded optimizer state (default: on for the paper preset under "
                                    "torchrun)")
     embodiment: Optional[str] = option(None, "overrides info.json robot_type", panel=_DATA)
-    latent_cache: Optional[str] = option(None, "folder of CoAE-encoded latents (stages after coae)", metavar="DIR",
+    latent_cache: Optional[str] = option(None, "folder of CoAE-encoded latents (phases after coae)", metavar="DIR",
                                          panel=_DATA)
     lpips: Optional[str] = option(None, "local LPIPS weights folder", metavar="DIR", panel=_COAE)
     teachers: dict = option(factory=dict, help="frozen alignment teacher (a local model folder, or NAME=vlm: the "
@@ -114,9 +114,9 @@ class TrainConfig:
     notes: list = field(default_factory=list, init=False)  # caps and choices, written to the start event
 
     def __post_init__(self) -> None:
-        if self.stage not in STAGES:
-            raise ValueError(f"TrainConfig.stage: expected one of {STAGES}, got {self.stage!r}")
-        d = STAGE_DEFAULTS[self.stage]
+        if self.phase not in PHASES:
+            raise ValueError(f"TrainConfig.phase: expected one of {PHASES}, got {self.phase!r}")
+        d = PHASE_DEFAULTS[self.phase]
         self.batch = self.batch or d["batch"]
         self.lr = self.lr if self.lr is not None else d["lr"]
         if self.steps < 1 or self.batch < 1:
@@ -124,11 +124,11 @@ class TrainConfig:
         if self.warmup is None:
             self.warmup = min(d["warmup"], max(1, self.steps // 10))
             if self.warmup < d["warmup"]:
-                self.notes.append(f"warmup: the {self.stage} default of {d['warmup']} steps capped at {self.warmup} "
+                self.notes.append(f"warmup: the {self.phase} default of {d['warmup']} steps capped at {self.warmup} "
                                   f"(steps // 10) for this {self.steps}-step run; --warmup sets it")
         elif self.warmup >= self.steps:
             self.notes.append(f"warmup: {self.warmup} steps >= steps={self.steps}: the rate never reaches lr={self.lr}")
-        want = self.cooldown if self.cooldown is not None else STAGE_COOLDOWN.get(self.stage, 0)
+        want = self.cooldown if self.cooldown is not None else PHASE_COOLDOWN.get(self.phase, 0)
         if want < 0:
             raise ValueError(f"TrainConfig.cooldown: expected >= 0 (steps, or a fraction < 1), got {want}")
         cooldown = cooldown_steps(want, self.steps)
@@ -138,8 +138,8 @@ class TrainConfig:
             cooldown = room
         self.cooldown = cooldown
         if self.init_dcae is not None:
-            if self.stage != "coae":
-                raise ValueError(f"TrainConfig.init_dcae: only for stage coae, got stage {self.stage!r}")
+            if self.phase != "coae":
+                raise ValueError(f"TrainConfig.init_dcae: only for phase coae, got phase {self.phase!r}")
             if self.init is not None:
                 raise ValueError("TrainConfig: give --init (a checkpoint) or --init-dcae (a DC-AE folder), not both")
         if self.dcae_transfer not in TRANSFER_INITS:
@@ -158,7 +158,7 @@ class Trainer:
         # 1. data first: a broken dataset fails before any model is built
         self.sources = open_sources(cfg.data, cfg.embodiment)
         # 2. policy
-        comps = ("coae", "svp", "idm") + (("vlm",) if cfg.stage in NEEDS_VLM else ())
+        comps = ("coae", "svp", "idm") + (("vlm",) if cfg.phase in NEEDS_VLM else ())
         if policy is None:
             policy = (Policy.from_checkpoint(cfg.init, components=comps) if cfg.init
                       else Policy.from_preset(cfg.preset, seed=cfg.seed, components=comps))
@@ -172,26 +172,26 @@ class Trainer:
         self.policy = policy.to(self.device)
         self._install_norm_stats()
         # 3. phase, samples, optimizers
-        self.stage = self._build_stage()
-        self.stage.notes[:0] = notes  # into the start event of log.jsonl, and printed once
+        self.phase = self._build_phase()
+        self.phase.notes[:0] = notes  # into the start event of log.jsonl, and printed once
         if self.rank == 0:
-            for note in self.stage.notes:
+            for note in self.phase.notes:
                 print(f"note: {note}", file=sys.stderr, flush=True)
         cache = None
-        if cfg.latent_cache and cfg.stage != "coae":
+        if cfg.latent_cache and cfg.phase != "coae":
             cache = LatentCache(cfg.latent_cache, self.policy.coae, self.sources)
             if self.rank == 0:
                 with CountBar("latent cache", "episodes", cfg.progress) as bar:
                     cache.build(progress=bar.update)
             if dist.is_initialized():
                 dist.barrier()
-        self.data = TrainingData(self.sources, cfg.stage, self.policy.cfg.schedule, self.policy.norm,
+        self.data = TrainingData(self.sources, cfg.phase, self.policy.cfg.schedule, self.policy.norm,
                                  self.policy.cfg.embodiments, seed=cfg.seed, cfg=SampleConfig(),
                                  latent_cache=cache, keep_decoded=cfg.keep_decoded)
         self.sampler = ResumableSampler(len(self.data), cfg.batch, cfg.seed, self.rank, self.world)
         zero1 = cfg.zero1 if cfg.zero1 is not None else (cfg.preset == "paper" and self.world > 1)
         self.zero1 = bool(zero1 and self.world > 1)
-        self.param_groups = self.stage.param_groups()
+        self.param_groups = self.phase.param_groups()
         self.optimizers = {n: build_optimizer(ps, cfg.lr, self.zero1) for n, ps in self.param_groups.items()}
         self._wrap_ddp()
         self.step = 0
@@ -215,9 +215,9 @@ class Trainer:
             if not keep:
                 self.policy.norm[emb] = st
 
-    def _build_stage(self):
+    def _build_phase(self):
         cfg, p = self.cfg, self.policy
-        if cfg.stage == "coae":
+        if cfg.phase == "coae":
             teachers, notes = {}, []
             if cfg.teachers:
                 from dataclasses import replace
@@ -228,23 +228,23 @@ class Trainer:
                             for n, d in cfg.teachers.items()}
                 notes = fit_align_heads(p.coae, teachers)  # each head sized by its teacher's real features
                 p.cfg = replace(p.cfg, coae=p.coae.cfg)    # checkpoints then rebuild the same heads
-            stage = CoAEStage(p, adv_weight=cfg.adv_weight, lpips_path=cfg.lpips, teachers=teachers,
+            phase = CoAEPhase(p, adv_weight=cfg.adv_weight, lpips_path=cfg.lpips, teachers=teachers,
                               colour_weight=cfg.colour_weight,
                               disc_channels=min(32, p.cfg.coae.block_out_channels[1] * 2))
-            stage.notes.extend(notes)
-            return stage
-        if cfg.stage == "svp":
-            return STAGE_CLASSES["svp"](p, p_goal=cfg.p_goal)
-        if cfg.stage == "idm":
-            return STAGE_CLASSES["idm"](p)
-        return STAGE_CLASSES["cotrain"](p, variant=cfg.variant, seed=cfg.seed, rank=self.rank)
+            phase.notes.extend(notes)
+            return phase
+        if cfg.phase == "svp":
+            return PHASE_CLASSES["svp"](p, p_goal=cfg.p_goal)
+        if cfg.phase == "idm":
+            return PHASE_CLASSES["idm"](p)
+        return PHASE_CLASSES["cotrain"](p, variant=cfg.variant, seed=cfg.seed, rank=self.rank)
 
     def _wrap_ddp(self) -> None:
-        if self.world > 1 and not self.stage.manual_sync:
+        if self.world > 1 and not self.phase.manual_sync:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
             ids = [self.device.index] if self.device.type == "cuda" else None
-            self.stage.ddp = DDP(self.stage.loss_module, device_ids=ids)
+            self.phase.ddp = DDP(self.phase.loss_module, device_ids=ids)
 
     def autocast(self):
         if not self.cfg.bf16:
@@ -280,7 +280,7 @@ class Trainer:
 
     def sync_grads(self) -> None:
         """Average gradients across ranks (phases that DDP does not wrap)."""
-        if self.world == 1 or not self.stage.manual_sync:
+        if self.world == 1 or not self.phase.manual_sync:
             return
         for params in self.param_groups.values():
             grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
@@ -294,7 +294,7 @@ class Trainer:
 
     def compute_grads(self, batch: dict) -> dict[str, float]:
         self.zero_grad()
-        losses = self.stage.backward(batch, self.autocast)
+        losses = self.phase.backward(batch, self.autocast)
         self.sync_grads()
         return losses
 
@@ -329,7 +329,7 @@ class Trainer:
         return out
 
     def save(self) -> Optional[Path]:
-        if self.cfg.stage == "coae":  # corpus statistics of the current encoder (eq. 1's standardization)
+        if self.cfg.phase == "coae":  # corpus statistics of the current encoder (eq. 1's standardization)
             mean, std = compute_latent_stats(self.policy.coae, self.data, self.cfg.latent_stats_samples)
             self.policy.coae.set_latent_stats(mean, std)
         optim = self._optim_states()
@@ -337,10 +337,10 @@ class Trainer:
             return None
         d = self.out / "checkpoints" / f"step-{self.step:07d}"
         self.policy.save(d)
-        gens = self.stage.generators() if hasattr(self.stage, "generators") else {}
+        gens = self.phase.generators() if hasattr(self.phase, "generators") else {}
         save_train_state(d, self.step, {"next_batch": self.step, **{k: v for k, v in self.sampler.state_dict().items()
                                                                      if k != "next_batch"}},
-                         optim, gens, self.stage.modules(), _jsonable(asdict(self.cfg)))
+                         optim, gens, self.phase.modules(), _jsonable(asdict(self.cfg)))
         (self.out / "latest.json").write_text(json.dumps({"step": self.step, "path": str(d.relative_to(self.out))}))
         old = sorted((self.out / "checkpoints").glob("step-*"))[:-self.cfg.keep_checkpoints]
         for o in old:
@@ -358,15 +358,15 @@ class Trainer:
             getattr(self.policy, comp).load_state_dict(getattr(ck, comp).state_dict())
         self.policy.norm = ck.norm
         self.data.norm = ck.norm
-        for name, m in self.stage.modules().items():
+        for name, m in self.phase.modules().items():
             m.load_state_dict(module_state(tensors, name))
         for name, opt in self.optimizers.items():
             opt.load_state_dict(optimizer_load(name, meta["optim"][name], tensors))
         self.sampler.load_state_dict({**meta["sampler"], "world": self.world})
-        restore_rng(meta, tensors, self.stage.generators() if hasattr(self.stage, "generators") else {})
+        restore_rng(meta, tensors, self.phase.generators() if hasattr(self.phase, "generators") else {})
         self.step = int(meta["step"])
-        if isinstance(self.stage, CoAEStage):
-            self.stage.step_idx = self.step
+        if isinstance(self.phase, CoAEPhase):
+            self.phase.step_idx = self.step
 
     # -- run -----------------------------------------------------------------------------------
 
@@ -375,9 +375,9 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         log = open(self.out / "log.jsonl", "a") if self.rank == 0 else None
         if log:
-            log.write(json.dumps({"event": "start", "stage": cfg.stage, "preset": self.policy.cfg.name,
+            log.write(json.dumps({"event": "start", "phase": cfg.phase, "preset": self.policy.cfg.name,
                                   "step": self.step, "world": self.world, "samples": len(self.data),
-                                  "notes": self.stage.notes, "config": _jsonable(asdict(cfg))}) + "\n")
+                                  "notes": self.phase.notes, "config": _jsonable(asdict(cfg))}) + "\n")
         bar = _progress(cfg, self.step) if (cfg.progress and self.rank == 0) else None
         stop = _StopRequest()
         last_save = time.monotonic()
@@ -508,10 +508,10 @@ class _progress:
     def __init__(self, cfg: TrainConfig, start: int):
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-        self.p = Progress(TextColumn(f"[bold]{cfg.stage}"), BarColumn(), MofNCompleteColumn(),
+        self.p = Progress(TextColumn(f"[bold]{cfg.phase}"), BarColumn(), MofNCompleteColumn(),
                           TextColumn("{task.fields[info]}"), TimeRemainingColumn())
         self.p.start()
-        self.task = self.p.add_task(cfg.stage, total=cfg.steps, completed=start, info="")
+        self.task = self.p.add_task(cfg.phase, total=cfg.steps, completed=start, info="")
 
     def update(self, rec: dict) -> None:
         self.p.update(self.task, completed=rec["step"],

@@ -100,7 +100,7 @@ def load_lpips(path: Optional[str]):
     return model
 
 
-class CoAEStage:
+class CoAEPhase:
     name = "coae"
     manual_sync = True
 
@@ -256,7 +256,7 @@ class SVPLoss(nn.Module):
                 "raw_v": mf.raw_v, "clamp_frac": mf.clamp_frac, "goal_frac": g.float().mean()}
 
 
-class SVPStage:
+class SVPPhase:
     name = "svp"
     manual_sync = False
 
@@ -334,7 +334,7 @@ class IDMLoss(nn.Module):
         return {"loss": loss}
 
 
-class IDMStage:
+class IDMPhase:
     name = "idm"
     manual_sync = False
 
@@ -364,7 +364,7 @@ class IDMStage:
 # ----------------------------------------------------------------------------- cotrain (KASO)
 
 
-class CotrainStage:
+class CotrainPhase:
     name = "cotrain"
     manual_sync = True
 
@@ -400,4 +400,4 @@ class CotrainStage:
         return out
 
 
-STAGE_CLASSES = {"coae": CoAEStage, "svp": SVPStage, "idm": IDMStage, "cotrain": CotrainStage}
+PHASE_CLASSES = {"coae": CoAEPhase, "svp": SVPPhase, "idm": IDMPhase, "cotrain": CotrainPhase}

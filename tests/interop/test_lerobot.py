@@ -110,11 +110,11 @@ def assert_trains(root: Path, tmp_path: Path) -> None:
     from geact_cli import app
 
     runner = CliRunner()
-    for stage in ("svp", "idm", "cotrain"):
-        out = tmp_path / f"train-{stage}"
-        r = runner.invoke(app, ["train", stage, "--preset", "debug", "--data", str(root), "--out", str(out),
+    for phase in ("svp", "idm", "cotrain"):
+        out = tmp_path / f"train-{phase}"
+        r = runner.invoke(app, ["train", phase, "--preset", "debug", "--data", str(root), "--out", str(out),
                                 "--steps", "1", "--batch", "1", "--log-every", "1", "--no-progress"])
-        assert r.exit_code == 0, f"{stage}: {r.output}"
+        assert r.exit_code == 0, f"{phase}: {r.output}"
         log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
         assert np.isfinite(log[-1]["loss"]), log[-1]
 

@@ -16,7 +16,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from recipes.config import PICK_TASKS, RECIPES, StageRun
+from recipes.config import PICK_TASKS, RECIPES, PhaseRun
 from recipes.run import STEPS
 from robot_client.seeds import RECORD_SEED_BASE
 
@@ -118,14 +118,14 @@ def test_registry_and_configs():
     assert RECIPES.get("continue").init == "checkpoints/sim" and RECIPES.get("sim").init is None
     assert RECIPES.get("sim").tasks == PICK_TASKS and len(PICK_TASKS) == 6
     with pytest.raises(Exception, match="warmup"):
-        StageRun(steps=10, batch=1, lr=1e-3, warmup=11)
+        PhaseRun(steps=10, batch=1, lr=1e-3, warmup=11)
     with pytest.raises(Exception, match="recipe"):
         RECIPES.get("simm")
 
 
 def test_data_from_trains_on_another_runs_recordings_and_cache(finished, tmp_path):
     """`--data-from RUN`: nothing is recorded or cached in the new folder, RUN's seeds are kept for
-    the card and the disjointness check, `--steps` overrides a stage's count, and both show in the
+    the card and the disjointness check, `--steps` overrides a phase's count, and both show in the
     model card's command line."""
     src = finished[0]
     out = tmp_path / "again"
@@ -145,6 +145,6 @@ def test_data_from_trains_on_another_runs_recordings_and_cache(finished, tmp_pat
     other = _recipe(out, "--resume", "--init", str(init))  # without --data-from: refused, naming it
     assert other.wait(timeout=120) == 1 and str(src) in other.communicate()[0]
     bad = _recipe(tmp_path / "bad", "--steps", "svp=x")
-    assert bad.wait(timeout=120) == 2 and "STAGE=N" in bad.communicate()[0]
+    assert bad.wait(timeout=120) == 2 and "PHASE=N" in bad.communicate()[0]
     empty = _recipe(tmp_path / "none", "--data-from", str(tmp_path))
     assert empty.wait(timeout=120) == 1 and "recipe.json" in empty.communicate()[0]

@@ -1,5 +1,5 @@
 """geact_server.data: eq. 6 sample construction, clip-end handling, standardization stats,
-stage filtering, dataset errors before training, resumable sampler, latent-cache invalidation."""
+phase filtering, dataset errors before training, resumable sampler, latent-cache invalidation."""
 
 
 import numpy as np
@@ -137,7 +137,7 @@ def test_delta_actions_are_offsets_from_the_start_state_on_arm_joints_only(ds, t
     assert not NormStats.from_tensors(old, "aloha").is_delta
 
 
-def test_stage_filtering(tmp_path):
+def test_phase_filtering(tmp_path):
     cfg = get_preset("debug")
     no_lang = open_sources([make_dataset(tmp_path / "nolang", episodes=1, lang=False)])
     no_act = open_sources([make_dataset(tmp_path / "noact", episodes=1, actions=False)])

@@ -103,12 +103,12 @@ def test_copy_transfer_stays_available_and_modes_are_checked():
 
 def test_init_dcae_config_checks(tmp_path):
     base = dict(data=[str(tmp_path)], out=str(tmp_path / "o"), preset="debug", steps=4)
-    with pytest.raises(ValueError, match="only for stage coae"):
-        TrainConfig(stage="svp", init_dcae=str(tmp_path), **base)
+    with pytest.raises(ValueError, match="only for phase coae"):
+        TrainConfig(phase="svp", init_dcae=str(tmp_path), **base)
     with pytest.raises(ValueError, match="not both"):
-        TrainConfig(stage="coae", init_dcae=str(tmp_path), init=str(tmp_path), **base)
+        TrainConfig(phase="coae", init_dcae=str(tmp_path), init=str(tmp_path), **base)
     with pytest.raises(ValueError, match="dcae_transfer"):
-        TrainConfig(stage="coae", init_dcae=str(tmp_path), dcae_transfer="zeros", **base)
+        TrainConfig(phase="coae", init_dcae=str(tmp_path), dcae_transfer="zeros", **base)
 
 
 # ----------------------------------------------------------------------------- 2. teachers (eq. 2)
@@ -226,7 +226,7 @@ def test_coae_training_starts_from_dcae_with_the_vlm_teacher(tmp_path, capsys):
     ds = make_dataset(tmp_path / "ds", episodes=1, length=58)
     src = random_dcae(DEBUG, 4)
     src.save_pretrained(tmp_path / "dcae")
-    cfg = TrainConfig(stage="coae", data=[str(ds)], out=str(tmp_path / "run"), preset="debug", steps=2, batch=1,
+    cfg = TrainConfig(phase="coae", data=[str(ds)], out=str(tmp_path / "run"), preset="debug", steps=2, batch=1,
                       lr=5e-4, log_every=1, progress=False, latent_stats_samples=2, init_dcae=str(tmp_path / "dcae"),
                       teachers={"siglip2": "vlm"})
     tr = Trainer(cfg)
@@ -267,18 +267,18 @@ def test_lr_is_constant_after_warmup_with_a_final_cooldown():
 
 def test_schedule_defaults_caps_and_notes(tmp_path):
     base = dict(data=[str(tmp_path)], out=str(tmp_path / "o"), preset="debug")
-    svp = TrainConfig(stage="svp", steps=1000, **base)
+    svp = TrainConfig(phase="svp", steps=1000, **base)
     assert svp.warmup == 100 and svp.cooldown == 100
     assert any("20000 steps capped at 100" in n for n in svp.notes)
-    assert TrainConfig(stage="svp", steps=200_000, **base).notes == []      # 20k <= steps // 10: no cap, no note
-    assert TrainConfig(stage="svp", steps=200_000, **base).warmup == 20_000
-    assert TrainConfig(stage="idm", steps=1000, **base).cooldown == 0       # the other stages: constant
-    assert TrainConfig(stage="idm", steps=1000, cooldown=0.25, **base).cooldown == 250
-    assert TrainConfig(stage="svp", steps=1000, cooldown=300, **base).cooldown == 300
-    capped = TrainConfig(stage="svp", steps=100, warmup=60, cooldown=80, **base)
+    assert TrainConfig(phase="svp", steps=200_000, **base).notes == []      # 20k <= steps // 10: no cap, no note
+    assert TrainConfig(phase="svp", steps=200_000, **base).warmup == 20_000
+    assert TrainConfig(phase="idm", steps=1000, **base).cooldown == 0       # the other phases: constant
+    assert TrainConfig(phase="idm", steps=1000, cooldown=0.25, **base).cooldown == 250
+    assert TrainConfig(phase="svp", steps=1000, cooldown=300, **base).cooldown == 300
+    capped = TrainConfig(phase="svp", steps=100, warmup=60, cooldown=80, **base)
     assert capped.cooldown == 40 and any("cooldown: 80 steps capped at 40" in n for n in capped.notes)
     with pytest.raises(ValueError, match="cooldown"):
-        TrainConfig(stage="svp", steps=100, cooldown=2.5, **base)
+        TrainConfig(phase="svp", steps=100, cooldown=2.5, **base)
 
 
 # ----------------------------------------------------------------------------- 4. KASO micro-steps (App. B.5)
@@ -305,7 +305,7 @@ def test_every_arm_clips_the_mean_of_its_micro_steps(variant, monkeypatch):
                                                       ("e2e", cfg.lambda_e2e)]
     want = [w * res.losses[k] / n for k, w in terms]
     assert calls == pytest.approx(want, rel=1e-5)
-    assert res.losses["loss"] == pytest.approx(sum(want), rel=1e-5)      # what CotrainStage logs as "loss"
+    assert res.losses["loss"] == pytest.approx(sum(want), rel=1e-5)      # what CotrainPhase logs as "loss"
 
 
 def test_e2e_gradient_is_its_loss_gradient_not_a_third():

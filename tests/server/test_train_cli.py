@@ -130,7 +130,7 @@ def test_recipe_command_line_parses_to_the_same_config(parsed):
                     "--latent-cache", "/cache", "--variant", "e2e-pt", "--resume")
     assert r.exit_code == 0, r.output
     assert "checkpoint: /o/checkpoints/step-0000001" in r.output
-    want = TrainConfig(stage="cotrain", data=["/d1", "/d2"], out="/o", preset="debug", init="/pretrained",
+    want = TrainConfig(phase="cotrain", data=["/d1", "/d2"], out="/o", preset="debug", init="/pretrained",
                        steps=300, batch=4, lr=0.0005, warmup=20, cooldown=None, bf16=False, seed=0,
                        variant="e2e-pt", init_dcae=None, dcae_transfer="random", log_every=10, ckpt_every=100000,
                        ckpt_minutes=4.0, adv_weight=0.0, colour_weight=0.5, latent_stats_samples=8, resume=True,
@@ -146,7 +146,7 @@ def test_every_flag_reaches_its_field(parsed):
                     "--teacher", "dino=/m/dino", "--init-dcae", "/dcae", "--dcae-transfer", "copy", "--p-goal", "0.1",
                     "--workers", "2", "--keep-decoded", "3", "--keep-checkpoints", "5", "--progress")
     assert r.exit_code == 0, r.output
-    want = TrainConfig(stage="coae", data=["/d"], out="/o", steps=50, cooldown=0.2, bf16=True, seed=3, zero1=True,
+    want = TrainConfig(phase="coae", data=["/d"], out="/o", steps=50, cooldown=0.2, bf16=True, seed=3, zero1=True,
                        embodiment="aloha", lpips="/lp", teachers={"siglip2": "vlm", "dino": "/m/dino"},
                        init_dcae="/dcae", dcae_transfer="copy", p_goal=0.1, workers=2, keep_decoded=3,
                        keep_checkpoints=5, progress=True)
@@ -154,7 +154,7 @@ def test_every_flag_reaches_its_field(parsed):
     r, cfg = parsed("idm", "--data", "/d", "--out", "/o", "--no-zero1")
     assert r.exit_code == 0 and cfg.zero1 is False
     r, cfg = parsed("idm", "--data", "/d", "--out", "/o")
-    assert asdict(cfg) == asdict(TrainConfig(stage="idm", data=["/d"], out="/o"))  # the defaults are the fields'
+    assert asdict(cfg) == asdict(TrainConfig(phase="idm", data=["/d"], out="/o"))  # the defaults are the fields'
 
 
 def _one_line(text: str) -> str:
@@ -162,7 +162,7 @@ def _one_line(text: str) -> str:
 
 
 @pytest.mark.parametrize("argv, says", [
-    (["cotrian"], ["STAGE", "expected one of ['coae', 'svp', 'idm', 'cotrain'], got 'cotrian'"]),
+    (["cotrian"], ["PHASE", "expected one of ['coae', 'svp', 'idm', 'cotrain'], got 'cotrian'"]),
     (["cotrain", "--variant", "kasso"], ["--variant", "expected one of ['kaso', 'e2e-pt', 'e2e'], got 'kasso'"]),
     (["coae", "--teacher", "siglip2"], ["--teacher", "expected NAME=DIR, got 'siglip2'"]),
     (["coae", "--dcae-transfer", "zeros"], ["--dcae-transfer", "expected one of ['random', 'copy'], got 'zeros'"]),
@@ -179,4 +179,4 @@ def test_bad_values_name_the_flag_expected_and_received(parsed, argv, says):
 def test_config_errors_are_reported_not_raised(parsed):
     r, cfg = parsed("svp", "--data", "/d", "--out", "/o", "--init-dcae", "/dcae")
     assert r.exit_code == 2 and cfg is None
-    assert "error: TrainConfig.init_dcae: only for stage coae, got stage 'svp'" in r.output
+    assert "error: TrainConfig.init_dcae: only for phase coae, got phase 'svp'" in r.output

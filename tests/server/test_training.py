@@ -1,4 +1,4 @@
-"""geact_server.training: each stage's loss falls on a tiny dataset (debug preset), exact resume,
+"""geact_server.training: each phase's loss falls on a tiny dataset (debug preset), exact resume,
 and the `train` CLI command on a local typer app."""
 
 import json
@@ -26,8 +26,8 @@ def cache(tmp_path_factory):
     return str(tmp_path_factory.mktemp("cache"))  # shared: same debug CoAE weights -> same key
 
 
-def _cfg(ds, out, stage, **kw):
-    base = dict(stage=stage, data=[str(ds)], out=str(out), preset="debug", steps=STEPS, batch=2, lr=2e-3,
+def _cfg(ds, out, phase, **kw):
+    base = dict(phase=phase, data=[str(ds)], out=str(out), preset="debug", steps=STEPS, batch=2, lr=2e-3,
                 warmup=1, log_every=1, ckpt_every=1000, progress=False, keep_decoded=2, latent_stats_samples=4)
     base.update(kw)
     return TrainConfig(**base)
@@ -36,30 +36,30 @@ def _cfg(ds, out, stage, **kw):
 TERMS = {"coae": "mse", "svp": "raw_v", "idm": "loss", "cotrain": "idm"}
 
 
-@pytest.mark.parametrize("stage", ["coae", "svp", "idm", "cotrain"])
-def test_stage_loss_falls(ds, cache, tmp_path, stage):
-    kw = dict(batch=1, steps=12, lr=5e-4) if stage == "coae" else dict(latent_cache=cache)
-    if stage == "cotrain":
+@pytest.mark.parametrize("phase", ["coae", "svp", "idm", "cotrain"])
+def test_phase_loss_falls(ds, cache, tmp_path, phase):
+    kw = dict(batch=1, steps=12, lr=5e-4) if phase == "coae" else dict(latent_cache=cache)
+    if phase == "cotrain":
         kw.update(steps=12)
-    tr = Trainer(_cfg(ds, tmp_path / stage, stage, **kw))
+    tr = Trainer(_cfg(ds, tmp_path / phase, phase, **kw))
     recs = [tr.train_step() for _ in range(tr.cfg.steps)]
-    term = [r[TERMS[stage]] for r in recs]
+    term = [r[TERMS[phase]] for r in recs]
     assert all(np.isfinite(r["loss"]) and np.isfinite(r["grad_norm"]) for r in recs)
-    factor = 0.95 if stage == "cotrain" else 0.8  # cotrain: the IDM term, 12 steps
+    factor = 0.95 if phase == "cotrain" else 0.8  # cotrain: the IDM term, 12 steps
     assert np.mean(term[-4:]) < factor * np.mean(term[:4]), term
-    if stage == "cotrain":
+    if phase == "cotrain":
         assert all(r["replay_exact"] == 1.0 and "energy_chosen" in r and "energy_spread" in r for r in recs)
 
 
-@pytest.mark.parametrize("stage", ["idm", "coae", "svp", "cotrain"])
-def test_resume_gives_same_next_step_loss(ds, cache, tmp_path, stage):
+@pytest.mark.parametrize("phase", ["idm", "coae", "svp", "cotrain"])
+def test_resume_gives_same_next_step_loss(ds, cache, tmp_path, phase):
     kw = dict(steps=4, ckpt_every=2, lr=1e-3, warmup=3)
-    kw.update(dict(batch=1) if stage == "coae" else dict(latent_cache=cache))
-    full = Trainer(_cfg(ds, tmp_path / "full", stage, **kw))
+    kw.update(dict(batch=1) if phase == "coae" else dict(latent_cache=cache))
+    full = Trainer(_cfg(ds, tmp_path / "full", phase, **kw))
     full.run()
-    part = Trainer(_cfg(ds, tmp_path / "part", stage, **{**kw, "steps": 2}))
+    part = Trainer(_cfg(ds, tmp_path / "part", phase, **{**kw, "steps": 2}))
     part.run()
-    resumed = Trainer(_cfg(ds, tmp_path / "part", stage, **kw, resume=True))
+    resumed = Trainer(_cfg(ds, tmp_path / "part", phase, **kw, resume=True))
     assert resumed.step == 2
     resumed.run()
 
@@ -117,7 +117,8 @@ def test_train_cli(ds, tmp_path):
                             "--steps", "2", "--batch", "1", "--log-every", "1", "--no-progress"])
     assert r.exit_code == 0, r.output
     log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
-    assert log[0]["event"] == "start" and {"loss", "lr", "grad_norm", "samples_per_s"} <= set(log[-1])
+    assert log[0]["event"] == "start" and log[0]["phase"] == "idm"  # the training phase (wire hops are stages)
+    assert {"loss", "lr", "grad_norm", "samples_per_s"} <= set(log[-1])
     bad = make_dataset(tmp_path / "bad", episodes=1, length=58)
     (bad / "meta" / "info.json").write_text("{not json")
     r = runner.invoke(app, ["train", "svp", "--preset", "debug", "--data", str(bad), "--out", str(tmp_path / "o2")])

@@ -30,10 +30,10 @@ def _run_two_ranks(target, *args) -> None:
     assert all(p.exitcode == 0 for p in procs), [p.exitcode for p in procs]
 
 
-def _grads(stage: str, ds: str, out: str, batch: int):
+def _grads(phase: str, ds: str, out: str, batch: int):
     from geact_server.training import TrainConfig, Trainer
 
-    tr = Trainer(TrainConfig(stage=stage, data=[ds], out=out, preset="debug", steps=2, batch=batch, progress=False,
+    tr = Trainer(TrainConfig(phase=phase, data=[ds], out=out, preset="debug", steps=2, batch=batch, progress=False,
                              keep_decoded=1))
     tr.compute_grads(tr.next_batch())
     params = [p for ps in tr.param_groups.values() for p in ps]
@@ -41,23 +41,23 @@ def _grads(stage: str, ds: str, out: str, batch: int):
             for i, p in enumerate(params)}
 
 
-def _worker(rank: int, world: int, port: int, stage: str, ds: str, out: str):
+def _worker(rank: int, world: int, port: int, phase: str, ds: str, out: str):
     torch.set_num_threads(1)
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
     dist.init_process_group("gloo", rank=rank, world_size=world, timeout=__import__("datetime").timedelta(seconds=60))
     try:
-        g = _grads(stage, ds, out, batch=1)
+        g = _grads(phase, ds, out, batch=1)
         if rank == 0:
             save_file(g, str(Path(out) / "ddp_grads.safetensors"))
     finally:
         dist.destroy_process_group()
 
 
-@pytest.mark.parametrize("stage", ["idm", pytest.param("svp", marks=pytest.mark.slow)])
-def test_ddp_grads_equal_single_process(stage, tmp_path):
+@pytest.mark.parametrize("phase", ["idm", pytest.param("svp", marks=pytest.mark.slow)])
+def test_ddp_grads_equal_single_process(phase, tmp_path):
     ds = str(make_dataset(tmp_path / "ds", episodes=1, length=58))
-    single = _grads(stage, ds, str(tmp_path / "single"), batch=2)
-    _run_two_ranks(_worker, stage, ds, str(tmp_path))
+    single = _grads(phase, ds, str(tmp_path / "single"), batch=2)
+    _run_two_ranks(_worker, phase, ds, str(tmp_path))
     ddp = load_file(str(tmp_path / "ddp_grads.safetensors"))
     assert set(ddp) == set(single)
     for k in single:
@@ -68,7 +68,7 @@ def _stepped(ds: str, out: str, batch: int, zero1: bool):
     """Parameters after one optimizer step (AdamW, or ZeRO-1 sharded AdamW under DDP)."""
     from geact_server.training import TrainConfig, Trainer
 
-    tr = Trainer(TrainConfig(stage="idm", data=[ds], out=out, preset="debug", steps=2, batch=batch, progress=False,
+    tr = Trainer(TrainConfig(phase="idm", data=[ds], out=out, preset="debug", steps=2, batch=batch, progress=False,
                              keep_decoded=1, zero1=zero1))
     tr.train_step()
     params = [p for ps in tr.param_groups.values() for p in ps]
