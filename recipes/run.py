@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Callable, Optional
 
 from recipes.config import PhaseRun, RecipeConfig
+from services.pdeathsig import with_pdeathsig
 
 STEPS = ("record", "coae", "cache", "svp+idm", "merge", "cotrain", "export", "eval")
 
@@ -121,8 +122,10 @@ class RecipeRun:
         f.write(f"\n$ {' '.join(argv)}\n")
         f.flush()
         # Own session: a terminal's Ctrl-C reaches only the recipe, which forwards SIGTERM, so every
-        # child checkpoints instead of dying mid-step.
-        proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=self.env(threads),
+        # child checkpoints instead of dying mid-step. And tied to the recipe (services/pdeathsig.py):
+        # a recipe killed outright (SIGKILL, a test harness giving up) still sends its children
+        # SIGTERM, so no trainer or cache builder lives on, orphaned, on both cores.
+        proc = subprocess.Popen(with_pdeathsig(argv), stdout=f, stderr=subprocess.STDOUT, env=self.env(threads),
                                 start_new_session=True, cwd=os.getcwd())
         f.close()
         _share_niceness(proc.pid)

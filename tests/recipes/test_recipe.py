@@ -150,3 +150,22 @@ def test_data_from_trains_on_another_runs_recordings_and_cache(finished, tmp_pat
     assert bad.wait(timeout=120) == 2 and "PHASE=N" in bad.communicate()[0]
     empty = _recipe(tmp_path / "none", "--data-from", str(tmp_path))
     assert empty.wait(timeout=120) == 1 and "recipe.json" in empty.communicate()[0]
+
+
+def test_a_killed_recipe_takes_its_children_with_it(tmp_path):
+    """A recipe SIGKILLed (no chance to forward SIGTERM) still stops its step's child: spawn ties
+    each child to the recipe (services/pdeathsig.py), so no trainer lives on orphaned."""
+    script = ("import sys, time\nfrom pathlib import Path\nfrom recipes.config import RECIPES\n"
+              "from recipes.run import RecipeRun\n"
+              f"r = RecipeRun(RECIPES.get('debug'), Path({str(tmp_path)!r}))\n"
+              "c = r.spawn('sleeper', [sys.executable, '-c', 'import time; time.sleep(120)'], threads=1)\n"
+              "print(c.proc.pid, flush=True)\ntime.sleep(120)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    child = int(parent.stdout.readline())
+    assert Path(f"/proc/{child}").exists()
+    parent.kill()
+    parent.wait(10)
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and Path(f"/proc/{child}").exists():
+        time.sleep(0.1)
+    assert not Path(f"/proc/{child}").exists(), "the recipe's child outlived it"
