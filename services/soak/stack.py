@@ -19,7 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
-from services.launcher import free_port
+from geact_server.dataclass_cli import to_argv
+from services.launcher import ServeSettings, free_port, parse_replicas
 from services.pdeathsig import with_pdeathsig
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -167,11 +168,12 @@ class Stack:
         self.log_folder = s.log_dir or tempfile.mkdtemp(prefix="geact-soak-")
         Path(self.log_folder).mkdir(parents=True, exist_ok=True)
         self.state_file = Path(self.log_folder) / "state.json"
-        src = ["--preset", s.preset] if s.preset else ["--checkpoint", s.checkpoint]
-        cmd = [sys.executable, "-m", "services.cli", "serve", *src, "--http-port", str(self.http_port),
-               "--zenoh-listen", self.endpoint, "--stage-timeout", str(s.stage_timeout_s),
-               "--ready-timeout", str(s.ready_timeout_s), "--torch-threads", str(s.torch_threads),
-               "--state-file", str(self.state_file), *(["--replicas", s.replicas] if s.replicas else [])]
+        # The stack `geact serve` runs, written as its flags from ServeSettings (dataclass_cli.to_argv).
+        serve = ServeSettings(preset=s.preset, checkpoint=s.checkpoint, http_port=self.http_port,
+                              zenoh_listen=self.endpoint, stage_timeout_s=s.stage_timeout_s,
+                              ready_timeout_s=s.ready_timeout_s, torch_threads=s.torch_threads,
+                              state_file=str(self.state_file), replicas=parse_replicas(s.replicas or ""))
+        cmd = [sys.executable, "-m", "services.cli", "serve", *to_argv(serve)]
         out = self._log("launcher")
         p = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
         self.launcher = Proc("launcher", "launcher", p.pid, cmd, popen=p)
