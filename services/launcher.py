@@ -27,14 +27,13 @@ from pathlib import Path
 from typing import Optional
 
 from geact_proto import ACTION_KEY_TEMPLATE, OBSERVATION_KEY_TEMPLATE, WORKER_STAGES
-from geact_proto.zconfig import DEFAULT_ENDPOINT, ZenohSettings
+from geact_proto.zconfig import DEFAULT_ENDPOINT, ZenohSettings, split_endpoints
 
 from geact_server.dataclass_cli import option, to_argv
 from services.batching import BatchSettings
 from services.gateway.settings import GatewaySettings, StageTimeouts
 from services.pdeathsig import with_pdeathsig
 from services.worker import WorkerSettings
-from services.zenoh_cli import split_endpoints
 
 
 def free_port() -> int:

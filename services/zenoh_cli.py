@@ -5,14 +5,11 @@ flags each their own way. Endpoint lists are comma-separated on the command line
 
 from __future__ import annotations
 
+from geact_proto.zconfig import split_endpoints
+
 from geact_server.dataclass_cli import not_cli, option
 
 TUNED = "one tuning for every geact process, set in code (geact_proto/zconfig.py says why), not per deployment"
-
-
-def split_endpoints(text: str) -> tuple[str, ...]:
-    """'tcp/a:1, tcp/b:2' -> ('tcp/a:1', 'tcp/b:2'); '' -> ()."""
-    return tuple(x.strip() for x in (text or "").split(",") if x.strip())
 
 
 def join_endpoints(endpoints: tuple[str, ...]) -> str:

@@ -34,6 +34,11 @@ SWITCH_INTERVAL_S = 0.0005
 Mode = Literal["peer", "router", "client"]
 
 
+def split_endpoints(text: str | None) -> tuple[str, ...]:
+    """'tcp/a:1, tcp/b:2' -> ('tcp/a:1', 'tcp/b:2'); '' or None -> (): the command line's form."""
+    return tuple(x.strip() for x in (text or "").split(",") if x.strip())
+
+
 @dataclass(frozen=True)
 class ZenohSettings:
     mode: Mode = "peer"
@@ -58,8 +63,7 @@ class ZenohSettings:
     @classmethod
     def from_strings(cls, listen: str | None = None, connect: str | None = None, mode: str = "peer") -> "ZenohSettings":
         """Comma-separated endpoint lists, as the CLI takes them."""
-        split = lambda s: tuple(x.strip() for x in (s or "").split(",") if x.strip())  # noqa: E731
-        return cls(mode=mode, listen=split(listen), connect=split(connect))  # type: ignore[arg-type]
+        return cls(mode=mode, listen=split_endpoints(listen), connect=split_endpoints(connect))  # type: ignore[arg-type]
 
 
 def explicit_endpoints(mode: str, listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()) -> dict[str, object]:
