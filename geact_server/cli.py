@@ -59,7 +59,7 @@ def bench(preset: str = typer.Option("small", help=PRESET_HELP, callback=_preset
           euler_steps: int = typer.Option(50, min=1, help="steps of the multi-step baseline"),
           train: bool = typer.Option(True, help="also time one training step at batch 8"),
           threads: Optional[int] = typer.Option(None, help="torch threads (default: torch's choice)"),
-          runtime: str = typer.Option("eager,idm-kv-cache,default,compiled",
+          runtime: str = typer.Option("eager,idm-kv-cache,default,compiled,compiled-cpp",
                                       help="comma-separated runtimes (geact_server/runtime.py) timed side by "
                                            "side, each against the first; '' skips"),
           as_json: bool = typer.Option(False, "--json")) -> None:

@@ -89,7 +89,8 @@ class Policy(nn.Module):
             # the 5-step IDM loop went 2.2x faster compiled whole, 1.4x compiled per block).
             # dynamic=True: a worker's batch size and the instruction's token count vary per call,
             # and a recompile mid-serving would stall a request by tens of seconds.
-            self._compiled = {name: torch.compile(fn, dynamic=True) for name, fn in
+            self._compiled = {name: torch.compile(fn, dynamic=True, options=dict(opts.inductor) or None)
+                              for name, fn in
                               (("encode", self._encode_core), ("decode", self._decode_core),
                                ("plan", self._plan_core), ("inverse_dynamics", self._inverse_dynamics_core))}
         self._grounding_cache = GroundingCache(opts.grounding_cache) if opts.grounding_cache else None

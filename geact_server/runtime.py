@@ -2,7 +2,7 @@
 
 Every option here gives the same actions as the eager code up to float rounding (tests check each
 against `eager`); they differ only in speed, start-up time and memory, which `geact bench` measures
-side by side (`--runtime eager,default,compiled`). docs/serving.md, "Latency", has the figures.
+side by side (`--runtime eager,default,compiled,compiled-cpp`). docs/serving.md, "Latency", has the figures.
 """
 
 from __future__ import annotations
@@ -30,16 +30,20 @@ class RuntimeOptions:
     turns it off. `channels_last`: the CoAE's convolutions in NHWC. `compile`: torch.compile each
     stage's computation whole (Policy._*_core; needs a C++ compiler on CPU; the first call compiles,
     ~1-2 min for all stages on 2 cores, then cached on disk by inductor; a worker compiles before it
-    declares itself live, Policy.warm_up)."""
+    declares itself live, Policy.warm_up). `inductor`: options for that compile (torch.compile's
+    `options`), as (name, value) pairs so the runtime stays hashable and frozen."""
 
     idm_kv_cache: bool = True
     grounding_cache: int = 64
     channels_last: bool = False
     compile: bool = False
+    inductor: tuple[tuple[str, object], ...] = ()
 
     def __post_init__(self) -> None:
         require(isinstance(self.grounding_cache, int) and self.grounding_cache >= 0, "RuntimeOptions",
                 "grounding_cache", "an int >= 0 (entries; 0 = off)", self.grounding_cache)
+        require(self.compile or not self.inductor, "RuntimeOptions", "inductor",
+                "empty unless compile=True (they are torch.compile options)", self.inductor)
 
 
 RUNTIMES: Registry[RuntimeOptions] = Registry("runtime")
@@ -51,6 +55,10 @@ RUNTIMES.register("idm-kv-cache", RuntimeOptions(grounding_cache=0))
 RUNTIMES.register("default", RuntimeOptions())
 RUNTIMES.register("channels-last", RuntimeOptions(channels_last=True))
 RUNTIMES.register("compiled", RuntimeOptions(compile=True))
+# and inductor writes each graph's wrapper (the code that calls the kernels in order) in C++
+# instead of Python: the IDM's five Euler steps run ~300 kernels per chunk, each a Python call
+# otherwise. Compiling takes ~10 s longer (a C++ wrapper per graph). docs/serving.md, "Latency".
+RUNTIMES.register("compiled-cpp", RuntimeOptions(compile=True, inductor=(("cpp_wrapper", True),)))
 
 
 def get_runtime(name_or_options: str | RuntimeOptions) -> RuntimeOptions:

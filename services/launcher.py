@@ -80,7 +80,8 @@ class ServeSettings:
                                       cli_default="")
     torch_threads: int = option(1, "torch threads per worker process", min=1)
     runtime: str = option("default", "how workers run the model: eager, default (IDM K/V cache, grounding "
-                          "cache), compiled (torch.compile; ~1-2 min to start)")
+                          "cache), compiled (torch.compile; ~1-2 min to start), compiled-cpp (and C++ graph "
+                          "wrappers: the fastest)")
     max_batch: int = option(8, "dynamic batching: most requests per model call", min=1)
     max_wait_ms: float = option(1.0, "dynamic batching: hold a lone request this long", min=0, max=1000)
     stage_timeout_s: float = option(10.0, "seconds per stage hop before 503", min=0.1, max=600, flag="--stage-timeout")

@@ -72,7 +72,8 @@ class WorkerSettings:
     torch_threads: int = option(1, "torch threads of this worker", min=1, envvar="GEACT_TORCH_THREADS")
     device: str = option("cpu", "torch device, e.g. cuda:0")
     runtime: str = option("default", "how the model runs: eager, default (IDM K/V cache, grounding cache), "
-                          "compiled (torch.compile; ~1-2 min to start) (geact_server/runtime.py)")
+                          "compiled (torch.compile; ~1-2 min to start), compiled-cpp (and C++ graph wrappers: the fastest) "
+                          "(geact_server/runtime.py)")
     max_request_bytes: int = not_cli(DEFAULT_MAX_BYTES, why="geact_proto's message cap (DEFAULT_MAX_BYTES, 256 MiB), "
                                      "what the gateway's requests are built to; not a deployment choice")
     drain_timeout_s: float = not_cli(10.0, why="a bound on shutdown (the watchdog exits 5 s after it), not a "

@@ -72,6 +72,8 @@ def test_runtime_names_and_checks():
         get_runtime("compild")
     with pytest.raises(Exception, match="grounding_cache"):
         RuntimeOptions(grounding_cache=-1)
+    with pytest.raises(Exception, match="inductor"):  # compile options without compiling
+        RuntimeOptions(inductor=(("cpp_wrapper", True),))
     p = Policy.from_preset("debug", components=("coae", "vlm")).set_runtime("compiled")
     with pytest.raises(ValueError, match="un-compiled"):
         p.set_runtime("default")
@@ -81,9 +83,11 @@ NO_CXX = shutil.which("g++") is None and shutil.which("c++") is None
 
 
 @pytest.mark.skipif(NO_CXX, reason="torch.compile on CPU needs a C++ compiler")
-def test_compiled_idm_matches_eager():
-    """Only the IDM is called, so only its blocks compile (nn.Module.compile is lazy): ~15 s."""
-    eager, compiled = Policy.from_preset("debug"), Policy.from_preset("debug").set_runtime("compiled")
+@pytest.mark.parametrize("runtime", ["compiled", "compiled-cpp"])
+def test_compiled_idm_matches_eager(runtime):
+    """Only the IDM is called, so only its graph compiles (each stage compiles on first call): ~15 s,
+    ~25 s with the C++ wrapper."""
+    eager, compiled = Policy.from_preset("debug"), Policy.from_preset("debug").set_runtime(runtime)
     c = eager.cfg
     g = torch.Generator().manual_seed(0)
     cur = torch.randn(1, c.svp.views, 1, c.idm.tokens_per_frame, c.idm.latent_channels, generator=g)
