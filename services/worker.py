@@ -24,6 +24,7 @@ import sys
 import threading
 import time
 import uuid
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
@@ -346,7 +347,11 @@ def run_worker(settings: WorkerSettings, stop: Optional[threading.Event] = None)
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
     worker = Worker(settings)
-    with open_session(settings.zenoh) as session:
+    # Replies go back over the socket, never through an SHM pool of the worker's own: the gateway
+    # would keep that pool mapped after this worker died (docs/serving.md, "Soak and chaos"), and
+    # the replies are small (latents ~55 KB; decoded futures ~5 MB, off the chunk's path).
+    # Observations still arrive through the gateway's pool.
+    with open_session(dataclasses.replace(settings.zenoh, shm_send=False)) as session:
         worker.start(session)
         print(f"geact worker {worker.worker_id} ready: stages {[s.value for s in settings.stages]}", flush=True)
         try:

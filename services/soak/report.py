@@ -160,9 +160,11 @@ def build(*, settings: dict, results, load_end: float, t_start: float, messages,
         "throughput_rps": round(len(ok) / duration, 2),
         "misrouted": cross["misrouted"], "crosstalk": cross,
         "rss_mb": {p.name: {"start": p.rss_start, "warm": p.rss_warm, "end": p.rss_end, "peak": p.rss_peak,
-                            "growth_after_warmup_pct": (round(100.0 * (p.rss_end / p.rss_warm - 1.0), 1)
-                                                        if p.rss_warm and p.rss_end else None),
-                            "private_start": p.private_start, "private_end": p.private_end} for p in procs},
+                            "growth_after_warmup_pct": _growth(p.rss_warm, p.rss_end),
+                            "private_start": p.private_start, "private_warm": p.private_warm,
+                            "private_end": p.private_end, "private_growth_after_warmup_pct": _growth(
+                                p.private_warm, p.private_end),
+                            "shm_warm": p.shm_warm, "shm_end": p.shm_end} for p in procs},
         "kills": len(kills), "chaos": [_relative(row, t_start) for row in rows],
     }
     if shutdown is not None:
@@ -172,6 +174,10 @@ def build(*, settings: dict, results, load_end: float, t_start: float, messages,
     report["timing_violations"] = slow
     report["passed"] = not bad
     return report
+
+
+def _growth(warm: Optional[float], end: Optional[float]) -> Optional[float]:
+    return round(100.0 * (end / warm - 1.0), 1) if warm and end else None
 
 
 def _relative(row: dict, t0: float) -> dict:
@@ -200,8 +206,9 @@ def render(report: dict) -> str:
         lines.append(f"kill {k['victim']} at {k['at_s']} s ({k['survivors']} survivor(s)): back at "
                      f"{k['token_back_s']} s as {k['replacement']}; {k['failed']} failed {k['failed_stages'] or ''} "
                      f"max {k['max_failed_ms']} ms, last failure {k['recovery_s']} s after the token")
-    lines.append("rss MB (start -> after warm-up -> end): " + ", ".join(
-        f"{n} {v['start']}->{v.get('warm')}->{v['end']}" for n, v in report["rss_mb"].items()))
+    lines.append("rss MB (start -> after warm-up -> end; private, shm at warm-up -> end): " + ", ".join(
+        f"{n} {v['start']}->{v.get('warm')}->{v['end']} ({v.get('private_warm')}->{v.get('private_end')}, "
+        f"{v.get('shm_warm')}->{v.get('shm_end')})" for n, v in report["rss_mb"].items()))
     if "shutdown" in report:
         s = report["shutdown"]
         lines.append(f"SIGTERM: geact serve exited {s['launcher_rc']} in {s['launcher_exit_s']} s; children "

@@ -49,6 +49,19 @@ def rss_mb(pid: int) -> Optional[tuple[float, float]]:
     return round(m.rss / 2**20, 1), round((m.rss - getattr(m, "shared", 0)) / 2**20, 1)
 
 
+def shm_mb(pid: int) -> Optional[float]:
+    """Resident MB of the process's /dev/shm mappings: the Zenoh shared-memory pools it has read
+    from (its own and every sender's, a dead sender's included: docs/serving.md, "Soak and chaos").
+    Reads /proc/PID/smaps, a few ms, so only at the warm-up and final readings."""
+    import psutil
+
+    try:
+        maps = psutil.Process(pid).memory_maps(grouped=True)
+    except (psutil.NoSuchProcess, psutil.AccessDenied):
+        return None
+    return round(sum(m.rss for m in maps if m.path.startswith("/dev/shm/")) / 2**20, 1)
+
+
 def tree(pid: int) -> list[int]:
     """pid's descendants (children, grandchildren...)."""
     import psutil
@@ -107,14 +120,18 @@ class Proc:
     rss_end: Optional[float] = None
     rss_peak: Optional[float] = None
     private_start: Optional[float] = None
+    private_warm: Optional[float] = None
     private_end: Optional[float] = None
+    shm_warm: Optional[float] = None  # resident MB of Zenoh SHM pools (shm_mb), at warm-up and at the end
+    shm_end: Optional[float] = None
     ready_at: Optional[float] = None  # monotonic: replacement printed "ready" (its token is declared)
     worker_id: Optional[str] = None  # a replacement's, from that line
     killed_at: Optional[float] = None
 
-    def sample_rss(self, warm: bool = False) -> None:
+    def sample_rss(self, warm: bool = False, final: bool = False) -> None:
         """`warm`: also the reading after warm-up, the base of the growth figure (the first
-        minutes fill allocator arenas, caches and queues; growth after that is what leaks)."""
+        minutes fill allocator arenas, caches and queues; growth after that is what leaks).
+        `warm` and `final` readings also count the SHM pools' pages (shm_mb)."""
         got = rss_mb(self.pid)
         if got is None:
             return
@@ -122,7 +139,9 @@ class Proc:
         if self.rss_start is None:
             self.rss_start, self.private_start = v, private
         if warm and self.rss_warm is None:
-            self.rss_warm = v
+            self.rss_warm, self.private_warm, self.shm_warm = v, private, shm_mb(self.pid)
+        if final:
+            self.shm_end = shm_mb(self.pid)
         self.rss_peak = v if self.rss_peak is None else max(self.rss_peak, v)
         self.rss_end, self.private_end = v, private
 
@@ -247,7 +266,7 @@ class Stack:
             for p in self.procs:
                 # A replacement's start is read once it serves, not while it still imports torch.
                 if p.killed_at is None and (p.popen is None or p.ready_at is not None):
-                    p.sample_rss(warm=warm)
+                    p.sample_rss(warm=warm, final=final)
             self.rss_frozen = final
 
     # -- shutdown ----------------------------------------------------------------------------

@@ -28,6 +28,12 @@ def test_config_is_explicit_peer_without_scouting():
     d = config_dict(ZenohSettings(connect=("tcp/127.0.0.1:7447",)))
     assert d["connect/timeout_ms"] == -1 and d["connect/exit_on_failure"] is False  # retry in background
     build_config(ZenohSettings(mode="router", listen=("tcp/127.0.0.1:7447",)))  # accepted by zenoh
+    assert d["transport/shared_memory/transport_optimization/enabled"] is True
+    # a worker still reads SHM messages but sends none through a pool of its own
+    d = config_dict(ZenohSettings(connect=("tcp/127.0.0.1:7447",), shm_send=False))
+    assert d["transport/shared_memory/enabled"] is True
+    assert d["transport/shared_memory/transport_optimization/enabled"] is False
+    build_config(ZenohSettings(connect=("tcp/127.0.0.1:7447",), shm_send=False))
 
 
 @pytest.mark.parametrize("kw", [dict(mode="mesh"), dict(listen=("7447",)), dict(mode="client")])
