@@ -41,6 +41,7 @@ def main() -> None:
 
     from geact_server.bench import synthetic_observation
     from geact_server.policy import Policy
+    from services.batching import BatchSettings
     from services.launcher import ServeSettings, Stack, parse_replicas
 
     obs = synthetic_observation()
@@ -60,7 +61,7 @@ def main() -> None:
 
     port = _port()
     stack = Stack(ServeSettings(preset=a.preset, http_port=port, zenoh_listen=f"tcp/127.0.0.1:{_port()}",
-                                torch_threads=a.threads, max_wait_ms=a.max_wait_ms,
+                                torch_threads=a.threads, batch=BatchSettings(max_wait_ms=a.max_wait_ms),
                                 replicas=parse_replicas(a.replicas)))
     try:
         stack.start()

@@ -22,7 +22,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
@@ -33,7 +33,7 @@ from geact_server.dataclass_cli import option, to_argv
 from services.batching import BatchSettings
 from services.gateway.settings import GatewaySettings, StageTimeouts
 from services.pdeathsig import with_pdeathsig
-from services.worker import WorkerSettings
+from services.worker import RUNTIME_HELP, WorkerSettings
 
 
 def free_port() -> int:
@@ -79,11 +79,8 @@ class ServeSettings:
                                       "svp=2,idm=2", cli_type=str, parse=parse_replicas, unparse=replicas_text,
                                       cli_default="")
     torch_threads: int = option(1, "torch threads per worker process", min=1)
-    runtime: str = option("default", "how workers run the model: eager, default (IDM K/V cache, grounding "
-                          "cache), compiled (torch.compile; ~1-2 min to start), compiled-cpp (and C++ graph "
-                          "wrappers: the fastest)")
-    max_batch: int = option(8, "dynamic batching: most requests per model call", min=1)
-    max_wait_ms: float = option(1.0, "dynamic batching: hold a lone request this long", min=0, max=1000)
+    runtime: str = option("default", f"how workers run the model: {RUNTIME_HELP}")
+    batch: BatchSettings = field(default_factory=BatchSettings)  # --max-batch, --max-wait-ms: every worker's
     stage_timeout_s: float = option(10.0, "seconds per stage hop before 503", min=0.1, max=600, flag="--stage-timeout")
     ready_timeout_s: float = option(180.0, "seconds to wait for /readyz", flag="--ready-timeout")
     grace_s: float = option(5.0, "on stop: seconds each child has after SIGTERM before SIGKILL", min=0,
@@ -110,7 +107,7 @@ def gateway_settings(s: ServeSettings) -> GatewaySettings:
 def worker_settings(s: ServeSettings, kind: str, metrics_port: Optional[int] = None) -> WorkerSettings:
     """A worker `geact serve` starts: connected to the gateway's endpoint, serving --preset or --checkpoint."""
     return WorkerSettings(kind=kind, zenoh=ZenohSettings(connect=split_endpoints(s.zenoh_listen)), preset=s.preset,
-                          checkpoint=s.checkpoint, batch=BatchSettings(s.max_batch, s.max_wait_ms),
+                          checkpoint=s.checkpoint, batch=s.batch,
                           torch_threads=s.torch_threads, runtime=s.runtime, metrics_port=metrics_port)
 
 

@@ -15,6 +15,7 @@ queryables (receivers drain their channels), then the batcher drains, then the s
 
 from __future__ import annotations
 
+import dataclasses
 import faulthandler
 import logging
 import os
@@ -24,7 +25,6 @@ import sys
 import threading
 import time
 import uuid
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
@@ -54,6 +54,11 @@ WORKER_KINDS = tuple(WORKER_STAGES)
 SIDE_NICE = 19  # niceness of the thread computing stages off the action path (decode)
 
 
+# geact_server/runtime.py's registry, for the --runtime help of `geact worker` and `geact serve`
+RUNTIME_HELP = ("eager, default (IDM K/V cache, grounding cache), compiled (torch.compile; ~1-2 min to start), "
+                "compiled-cpp (and C++ graph wrappers: the fastest); geact_server/runtime.py")
+
+
 @dataclass(frozen=True)
 class WorkerSettings:
     """`geact worker`'s options are these fields (geact_server/dataclass_cli.py: type, default, help;
@@ -72,9 +77,7 @@ class WorkerSettings:
     # 2-core dev machines are shared: do not let each worker take them all
     torch_threads: int = option(1, "torch threads of this worker", min=1, envvar="GEACT_TORCH_THREADS")
     device: str = option("cpu", "torch device, e.g. cuda:0")
-    runtime: str = option("default", "how the model runs: eager, default (IDM K/V cache, grounding cache), "
-                          "compiled (torch.compile; ~1-2 min to start), compiled-cpp (and C++ graph wrappers: the fastest) "
-                          "(geact_server/runtime.py)")
+    runtime: str = option("default", f"how the model runs: {RUNTIME_HELP}")
     max_request_bytes: int = not_cli(DEFAULT_MAX_BYTES, why="geact_proto's message cap (DEFAULT_MAX_BYTES, 256 MiB), "
                                      "what the gateway's requests are built to; not a deployment choice")
     drain_timeout_s: float = not_cli(10.0, why="a bound on shutdown (the watchdog exits 5 s after it), not a "

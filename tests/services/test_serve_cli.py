@@ -31,11 +31,10 @@ def _app() -> typer.Typer:
     return app
 
 
-def test_every_serve_settings_field_is_a_flag():
+def test_todays_serve_flags_stay():
+    """Every field has a flag (test_every_field_nested_included_has_a_flag_or_a_reason); these are
+    the spellings users and docs know, nested BatchSettings' --max-batch/--max-wait-ms included."""
     cmd = typer.main.get_command(_app()).commands["serve"]
-    params = {p.name: p for p in cmd.params}
-    for f in dataclasses.fields(ServeSettings):
-        assert f.name in params and f.metadata.get("help"), f"ServeSettings.{f.name} has no `geact serve` flag"
     opts = {o for p in cmd.params for o in p.opts}
     for flag in ("--preset --checkpoint --http-host --http-port --zenoh-listen --replicas --torch-threads --runtime "
                  "--max-batch --max-wait-ms --stage-timeout --ready-timeout --state-file --openpi-port "
@@ -73,7 +72,7 @@ def test_serve_flags_parse_to_the_same_settings(served, tmp_path):
     assert r.exit_code == 0, r.output
     assert s == ServeSettings(preset="debug", checkpoint=None, http_host="0.0.0.0", http_port=8123,
                               zenoh_listen="tcp/127.0.0.1:7555", replicas=parse_replicas("svp=2,idm=3"),
-                              torch_threads=2, runtime="eager", max_batch=4, max_wait_ms=2.5, stage_timeout_s=7.0,
+                              torch_threads=2, runtime="eager", batch=BatchSettings(4, 2.5), stage_timeout_s=7.0,
                               ready_timeout_s=60.0, grace_s=2.0, state_file=str(tmp_path / "state.json"),
                               openpi_port=8001, worker_metrics_port=9300)
     r, s = served("--preset", "debug")
@@ -241,9 +240,9 @@ def test_gateway_bad_values_name_the_flag(gateway_cli, argv, says):
 
 # Non-default values in every field that has a flag (preset and checkpoint exclude each other: two of each).
 SERVE = [ServeSettings(preset="debug", http_host="0.0.0.0", http_port=8123, zenoh_listen="tcp/127.0.0.1:7555",
-                       replicas=parse_replicas("svp=2,idm=3"), torch_threads=2, runtime="eager", max_batch=4,
-                       max_wait_ms=2.5, stage_timeout_s=7.0, ready_timeout_s=60.0, grace_s=2.0, state_file="/s.json",
-                       openpi_port=8001, worker_metrics_port=9300),
+                       replicas=parse_replicas("svp=2,idm=3"), torch_threads=2, runtime="eager",
+                       batch=BatchSettings(4, 2.5), stage_timeout_s=7.0, ready_timeout_s=60.0, grace_s=2.0,
+                       state_file="/s.json", openpi_port=8001, worker_metrics_port=9300),
          ServeSettings(checkpoint="/ckpt")]
 WORKER = [WorkerSettings(kind="svp", zenoh=ZenohSettings(mode="client", listen=("tcp/127.0.0.1:7001",),
                                                          connect=("tcp/a:7447", "tcp/b:7447")),
