@@ -47,9 +47,10 @@ class ZenohSettings:
     shm_pool_bytes: int = SHM_POOL_BYTES
     shared_memory: bool = True
     # Whether this process puts its own large messages (> 3 KB) into an SHM pool of its own; with it
-    # off the process still reads its peers' SHM messages. Workers turn it off (services/worker.py):
-    # a receiver keeps every sender's pool mapped for its own lifetime, a dead sender's included
-    # (zenoh#2787), so a gateway that outlived N worker restarts held N more pools.
+    # off the process still reads its peers' SHM messages. Workers turn it off, but for the one that
+    # decodes futures, which keeps a small pool (services/worker.py, worker_zenoh): a receiver keeps
+    # every sender's pool mapped for its own lifetime, a dead sender's included (zenoh#2787), so a
+    # gateway that outlived N worker restarts held N more pools.
     shm_send: bool = True
     retry_init_ms: int = 200  # reconnect quickly when a peer (the gateway) comes back
     retry_max_ms: int = 1000

@@ -11,6 +11,7 @@ import pytest
 from geact_proto.zconfig import SHM_POOL_BYTES
 
 from services.soak import ChaosSettings, SoakSettings, StackSettings, run_soak
+from services.worker import FUTURES_SHM_POOL_BYTES
 
 # The harness's own limits (ready 120 s, restart 60 s; 600 s each by default) fail a stuck run
 # with a message well before this one kills it.
@@ -41,12 +42,15 @@ def test_soak_with_a_chaos_kill_keeps_its_invariants(soak):
     assert set(kill["failed_stages"]) <= stages and kill["failed"] == soak["errors"], (kill, soak["errors_by_code"])
     assert set(soak["errors_by_code"]) <= {"unavailable", "timeout"}, soak["errors_by_code"]
     assert all(v["start"] and v["end"] for v in soak["rss_mb"].values()), soak["rss_mb"]
-    # Workers reply over the socket, so no process maps a pool but the gateway's (and the gateway
-    # its own): with worker pools the gateway held one more per worker it had heard from, the
-    # killed one's included, ~4 pools here (zenoh#2787).
-    pool_mb = SHM_POOL_BYTES / 2**20
-    assert all(v["shm_end"] is None or v["shm_end"] < 1.5 * pool_mb for v in soak["rss_mb"].values()), soak["rss_mb"]
-    assert soak["rss_mb"]["gateway"]["shm_end"], soak["rss_mb"]
+    # Workers reply over the socket (the svp worker's decoded futures through a 16 MiB pool), so
+    # the gateway maps its own pool and the small ones, the workers the gateway's: with 128 MiB
+    # worker pools the gateway held one more per worker it had heard from, the killed one's
+    # included (zenoh#2787), ~4 pools here.
+    pool_mb, small_mb = SHM_POOL_BYTES / 2**20, FUTURES_SHM_POOL_BYTES / 2**20
+    svps = sum(name.startswith("svp") for name in soak["rss_mb"])
+    rss = soak["rss_mb"]
+    assert rss["gateway"]["shm_end"] and rss["gateway"]["shm_end"] < pool_mb + svps * small_mb + 40, rss
+    assert all(v["shm_end"] is None or v["shm_end"] < pool_mb + small_mb + 40 for v in rss.values()), rss
     assert not soak["violations"], soak["violations"]
 
 
