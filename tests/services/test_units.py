@@ -155,3 +155,16 @@ def test_replicas_parse_and_register():
     assert res.exit_code == 0 and all(c in res.output for c in ("serve", "worker", "gateway"))
     res = CliRunner().invoke(app, ["worker", "idm"])  # neither --preset nor --checkpoint
     assert res.exit_code != 0
+
+
+def test_only_the_worker_that_decodes_futures_sends_through_shm():
+    """The gateway keeps a dead sender's pool mapped (zenoh#2787): workers reply over the socket,
+    but for the svp worker's ~5 MB decoded futures, through a small pool."""
+    from services.worker import FUTURES_SHM_POOL_BYTES, WorkerSettings, worker_zenoh
+
+    for kind in ("grounding", "idm"):
+        z = worker_zenoh(WorkerSettings(kind=kind, preset="debug"))
+        assert config_dict(z)["transport/shared_memory/transport_optimization/enabled"] is False
+        assert config_dict(z)["transport/shared_memory/enabled"] is True  # it still reads the gateway's pool
+    z = worker_zenoh(WorkerSettings(kind="svp", preset="debug"))
+    assert z.shm_send and z.shm_pool_bytes == FUTURES_SHM_POOL_BYTES
