@@ -15,7 +15,6 @@ queryables (receivers drain their channels), then the batcher drains, then the s
 
 from __future__ import annotations
 
-import dataclasses
 import faulthandler
 import logging
 import os
@@ -342,22 +341,6 @@ class Worker:
             _reply(query, msgpack.packb(self.health()))
 
 
-# The decoded futures of one chunk (3 views x 6 frames x 256x384x3, ~5.3 MB) a few times over.
-FUTURES_SHM_POOL_BYTES = 16 * 1024 * 1024
-
-
-def worker_zenoh(settings: WorkerSettings) -> ZenohSettings:
-    """The worker's session: observations arrive through the gateway's SHM pool, but replies go back
-    over the socket, since the gateway keeps a sender's pool mapped after the sender died (zenoh#2787;
-    docs/serving.md, "Soak and chaos": ~130 MB per worker restart). The one exception is a worker
-    that decodes futures: sent over the socket they cost 8% of a served call's latency with futures
-    on (1.17x against 1.09x), so it keeps a pool, small enough that a restart costs ~16 MB."""
-    if Stage.DECODE in settings.stages:
-        return dataclasses.replace(settings.zenoh, shm_pool_bytes=min(settings.zenoh.shm_pool_bytes,
-                                                                      FUTURES_SHM_POOL_BYTES))
-    return dataclasses.replace(settings.zenoh, shm_send=False)
-
-
 def run_worker(settings: WorkerSettings, stop: Optional[threading.Event] = None) -> int:
     """Process entry: load, serve until SIGTERM/SIGINT (or `stop`), shut down cleanly, return 0."""
     stop = stop or threading.Event()
@@ -366,7 +349,7 @@ def run_worker(settings: WorkerSettings, stop: Optional[threading.Event] = None)
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
     worker = Worker(settings)
-    with open_session(worker_zenoh(settings)) as session:
+    with open_session(settings.zenoh) as session:
         worker.start(session)
         print(f"geact worker {worker.worker_id} ready: stages {[s.value for s in settings.stages]}", flush=True)
         try:

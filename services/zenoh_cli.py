@@ -26,7 +26,6 @@ def zenoh_fields(*, listen: str, connect: str, listen_flag: str = "--listen") ->
         "connect": option(help=connect, **endpoints),
         "shm_pool_bytes": not_cli(why=TUNED),
         "shared_memory": not_cli(why=TUNED),
-        "shm_send": not_cli(why=TUNED),
         "retry_init_ms": not_cli(why=TUNED),
         "retry_max_ms": not_cli(why=TUNED),
     }

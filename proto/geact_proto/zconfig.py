@@ -46,12 +46,6 @@ class ZenohSettings:
     connect: tuple[str, ...] = ()
     shm_pool_bytes: int = SHM_POOL_BYTES
     shared_memory: bool = True
-    # Whether this process puts its own large messages (> 3 KB) into an SHM pool of its own; with it
-    # off the process still reads its peers' SHM messages. Workers turn it off, but for the one that
-    # decodes futures, which keeps a small pool (services/worker.py, worker_zenoh): a receiver keeps
-    # every sender's pool mapped for its own lifetime, a dead sender's included (zenoh#2787), so a
-    # gateway that outlived N worker restarts held N more pools.
-    shm_send: bool = True
     retry_init_ms: int = 200  # reconnect quickly when a peer (the gateway) comes back
     retry_max_ms: int = 1000
 
@@ -89,7 +83,6 @@ def config_dict(s: ZenohSettings) -> dict[str, object]:
     out: dict[str, object] = {
         **explicit_endpoints(s.mode, s.listen, s.connect),
         "transport/shared_memory/enabled": s.shared_memory,
-        "transport/shared_memory/transport_optimization/enabled": s.shared_memory and s.shm_send,
         "transport/shared_memory/transport_optimization/pool_size": s.shm_pool_bytes,
     }
     if s.connect:

@@ -11,7 +11,6 @@ import pytest
 from geact_proto.zconfig import SHM_POOL_BYTES
 
 from services.soak import ChaosSettings, SoakSettings, StackSettings, run_soak
-from services.worker import FUTURES_SHM_POOL_BYTES
 
 # The harness's own limits (ready 120 s, restart 60 s; 600 s each by default) fail a stuck run
 # with a message well before this one kills it.
@@ -42,15 +41,12 @@ def test_soak_with_a_chaos_kill_keeps_its_invariants(soak):
     assert set(kill["failed_stages"]) <= stages and kill["failed"] == soak["errors"], (kill, soak["errors_by_code"])
     assert set(soak["errors_by_code"]) <= {"unavailable", "timeout"}, soak["errors_by_code"]
     assert all(v["start"] and v["end"] for v in soak["rss_mb"].values()), soak["rss_mb"]
-    # Workers reply over the socket (the svp worker's decoded futures through a 16 MiB pool), so
-    # the gateway maps its own pool and the small ones, the workers the gateway's: with 128 MiB
-    # worker pools the gateway held one more per worker it had heard from, the killed one's
-    # included (zenoh#2787), ~4 pools here.
-    pool_mb, small_mb = SHM_POOL_BYTES / 2**20, FUTURES_SHM_POOL_BYTES / 2**20
-    svps = sum(name.startswith("svp") for name in soak["rss_mb"])
-    rss = soak["rss_mb"]
-    assert rss["gateway"]["shm_end"] and rss["gateway"]["shm_end"] < pool_mb + svps * small_mb + 40, rss
-    assert all(v["shm_end"] is None or v["shm_end"] < pool_mb + small_mb + 40 for v in rss.values()), rss
+    # The SHM share of each process's memory is read at the end (the gateway keeps every worker's
+    # pool it has read from mapped, a dead one's included: zenoh#2787, docs/serving.md): at least
+    # some of the pools (how much depends on how many requests the run made), never more than its
+    # resident total, and a pool at most per process it has heard from.
+    gw, procs = soak["rss_mb"]["gateway"], len(soak["rss_mb"])
+    assert 0 < gw["shm_end"] <= gw["end"] and gw["shm_end"] < procs * (SHM_POOL_BYTES / 2**20 + 40), gw
     assert not soak["violations"], soak["violations"]
 
 

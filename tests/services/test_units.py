@@ -28,12 +28,6 @@ def test_config_is_explicit_peer_without_scouting():
     d = config_dict(ZenohSettings(connect=("tcp/127.0.0.1:7447",)))
     assert d["connect/timeout_ms"] == -1 and d["connect/exit_on_failure"] is False  # retry in background
     build_config(ZenohSettings(mode="router", listen=("tcp/127.0.0.1:7447",)))  # accepted by zenoh
-    assert d["transport/shared_memory/transport_optimization/enabled"] is True
-    # a worker still reads SHM messages but sends none through a pool of its own
-    d = config_dict(ZenohSettings(connect=("tcp/127.0.0.1:7447",), shm_send=False))
-    assert d["transport/shared_memory/enabled"] is True
-    assert d["transport/shared_memory/transport_optimization/enabled"] is False
-    build_config(ZenohSettings(connect=("tcp/127.0.0.1:7447",), shm_send=False))
 
 
 @pytest.mark.parametrize("kw", [dict(mode="mesh"), dict(listen=("7447",)), dict(mode="client")])
@@ -155,16 +149,3 @@ def test_replicas_parse_and_register():
     assert res.exit_code == 0 and all(c in res.output for c in ("serve", "worker", "gateway"))
     res = CliRunner().invoke(app, ["worker", "idm"])  # neither --preset nor --checkpoint
     assert res.exit_code != 0
-
-
-def test_only_the_worker_that_decodes_futures_sends_through_shm():
-    """The gateway keeps a dead sender's pool mapped (zenoh#2787): workers reply over the socket,
-    but for the svp worker's ~5 MB decoded futures, through a small pool."""
-    from services.worker import FUTURES_SHM_POOL_BYTES, WorkerSettings, worker_zenoh
-
-    for kind in ("grounding", "idm"):
-        z = worker_zenoh(WorkerSettings(kind=kind, preset="debug"))
-        assert config_dict(z)["transport/shared_memory/transport_optimization/enabled"] is False
-        assert config_dict(z)["transport/shared_memory/enabled"] is True  # it still reads the gateway's pool
-    z = worker_zenoh(WorkerSettings(kind="svp", preset="debug"))
-    assert z.shm_send and z.shm_pool_bytes == FUTURES_SHM_POOL_BYTES
