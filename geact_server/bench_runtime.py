@@ -18,13 +18,17 @@ BURST = 5
 
 
 def bench_runtimes(preset: str, runtimes: list[str], repeats: int = 20,
-                   progress: Optional[Callable[[int], None]] = None) -> dict:
+                   progress: Optional[Callable[[int], None]] = None,
+                   build: Optional[Callable[[str], Policy]] = None) -> dict:
+    """`build(runtime)` makes each runtime's policy (default: the preset's random weights on CPU,
+    fp32; benchmarks/paper_gpu.py builds on a GPU in bf16)."""
+    build = build or (lambda name: Policy.from_preset(preset).set_runtime(name))
     obs = synthetic_observation()
     policies: dict[str, Policy] = {}
     warmup_s: dict[str, float] = {}
     unavailable: dict[str, str] = {}
     for name in runtimes:
-        policy = Policy.from_preset(preset).set_runtime(name)
+        policy = build(name)
         t0 = time.perf_counter()
         try:
             for _ in range(2):  # compiling happens here; the second call checks nothing recompiles

@@ -290,11 +290,16 @@ class Policy(nn.Module):
         spec = get_embodiment(obs.embodiment)
         gen = torch.Generator(device=self.device).manual_seed(seed) if seed is not None else None
         timing: dict[str, float] = {}
+        # On a GPU kernels run asynchronously: synchronize around each stage so that its figure is
+        # its own, not the one before it finishing (the last stage's .cpu() syncs anyway).
+        sync = torch.cuda.synchronize if self.device.type == "cuda" else (lambda: None)
         t_all = time.perf_counter()
 
         def timed(stage, fn, *args, **kw):
+            sync()
             t0 = time.perf_counter()
             out = fn(*args, **kw)
+            sync()
             timing[stage] = (time.perf_counter() - t0) * 1e3
             return out
 

@@ -17,9 +17,9 @@ def test_paper_gpu_script_smoke_run_on_cpu(tmp_path):
     report = json.loads(out.read_text())
     assert report["device"] == "cpu" and report["dtype"] == "bf16" and set(report["runtimes"]) == {"default", "eager"}
     for row in report["runtimes"].values():
-        stages = row["stages_ms"]
-        assert set(stages) == {*paper_gpu.STAGES, "total"} and all(stages[k]["p50"] > 0 for k in stages)
-    assert report["runtimes"]["default"]["vs_first"] == 1.0
+        stages = row["stages"]
+        assert set(stages) == set(paper_gpu.STAGES) and all(stages[k]["p50"] > 0 for k in stages)
+    assert report["runtimes"]["default"]["speedup"] == 1.0 and not report["unavailable"]
 
 
 def test_paper_gpu_script_says_when_there_is_no_gpu(monkeypatch):
