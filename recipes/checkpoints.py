@@ -38,6 +38,29 @@ def merge(svp_run: Path, idm_run: Path, out: Path) -> Path:
     return a.save(out)
 
 
+def extend_idm(checkpoint: Path, out: Path, seed: int = 0, **idm_fields) -> Path:
+    """The checkpoint with an IDM of more parts (e.g. context_blocks=2) holding the trained IDM's
+    weights: the new parts start as no-ops (zero output projections), so the extended IDM gives the
+    same actions until `geact train idm --init OUT` trains it on. CoAE, planner and statistics stay."""
+    from geact_server.models.idm import IDM
+
+    p = Policy.from_checkpoint(checkpoint)
+    p.cfg = dataclasses.replace(p.cfg, idm=dataclasses.replace(p.cfg.idm, **idm_fields))
+    torch.manual_seed(seed)
+    idm = IDM(p.cfg.idm)
+    try:
+        result = idm.load_state_dict(p.idm.state_dict(), strict=False)
+    except RuntimeError as e:  # a tensor of another shape
+        raise ValueError(f"extend_idm: {checkpoint}'s IDM does not fit {idm_fields}: {str(e)[:300]}") from None
+    if result.unexpected_keys or any(not k.startswith("ctx_") for k in result.missing_keys):
+        raise ValueError(f"extend_idm: {checkpoint}'s IDM does not fit {idm_fields}: missing "
+                         f"{result.missing_keys[:4]}, unexpected {result.unexpected_keys[:4]}")
+    p.idm = idm
+    if out.exists():
+        shutil.rmtree(out)
+    return p.save(out)
+
+
 def export(run: Path, out: Path, dtype: torch.dtype = torch.float16) -> Path:
     """The final training checkpoint without its optimizer state, weights in `dtype` (half
     precision fits the repository's 25 MB budget; the loader casts back to fp32)."""

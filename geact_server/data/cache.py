@@ -17,6 +17,7 @@ import hashlib
 import json
 import os
 import shutil
+from collections import OrderedDict
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
@@ -42,12 +43,16 @@ def source_key(src) -> str:
 
 
 class LatentCache:
-    def __init__(self, root: str | Path, coae, sources: Sequence):
+    def __init__(self, root: str | Path, coae, sources: Sequence, max_loaded: int = 100_000):
         self.root, self.coae, self.sources = Path(root), coae, list(sources)
         self.key = coae_hash(coae)
         self.dir = self.root / self.key[:16]
         self._keys = [source_key(s) for s in self.sources]
-        self._loaded: dict = {}
+        # Every loaded episode stays: an epoch then reads each file once. The old policy (clear all
+        # past 64) made a 720-episode run reload most samples from disk. `max_loaded` bounds memory
+        # for corpora that do not fit (least recently used out first).
+        self._loaded: OrderedDict = OrderedDict()
+        self.max_loaded = max_loaded
 
     def is_complete(self) -> bool:
         meta = self.dir / "meta.json"
@@ -103,9 +108,11 @@ class LatentCache:
     def get(self, source: int, episode: int, view: str, indices: Sequence[int]) -> torch.Tensor:
         """float32 [len(indices), N, C] standardized tokens."""
         key = (source, episode)
-        if key not in self._loaded:
-            if len(self._loaded) > 64:
-                self._loaded.clear()
+        if key in self._loaded:
+            self._loaded.move_to_end(key)
+        else:
+            while len(self._loaded) >= self.max_loaded:
+                self._loaded.popitem(last=False)
             path = self.dir / self._keys[source] / f"ep{episode:06d}.safetensors"
             if not path.is_file():
                 raise FileNotFoundError(f"{path}: latent cache incomplete (call LatentCache.build)")

@@ -44,17 +44,20 @@ class TrainingData(torch.utils.data.Dataset):
     """Keys are (row, position) pairs from ResumableSampler. A sample is a dict:
 
     frames uint8 [V, F, 256, 384, 3] (F = 7; 1 for phase coae) in the embodiment's view order, or
-    latents [V, F, N, C] when a LatentCache is given; actions [54, 32] standardized and
+    latents [V, F, N, C] when a LatentCache is given (plus head uint8 [256, 384, 3], the VLM's view,
+    for phases svp and cotrain unless head_frame=False); actions [54, 32] standardized and
     zero-padded; state [32]; dim_mask bool [32]; embodiment long; instruction str ("" if none);
     frame_index long [F]; seed long (per-sample noise seed).
     """
 
     def __init__(self, sources: Sequence, phase: str, schedule: ScheduleConfig, norm: dict[str, NormStats],
                  embodiments: Sequence[str], seed: int = 0, cfg: SampleConfig = SampleConfig(),
-                 latent_cache=None, keep_decoded: int = 0):
+                 latent_cache=None, keep_decoded: int = 0, head_frame: bool = True):
         self.sources, self.phase, self.schedule, self.cfg = list(sources), phase, schedule, cfg
         self.norm, self.embodiments, self.seed = norm, tuple(embodiments), int(seed)
         self.cache, self.keep_decoded = latent_cache, keep_decoded
+        # False for a text-only VLM (it never reads the head frame): no video decoded for it.
+        self.head_frame = head_frame
         self.index = build_index(self.sources, phase, cfg, schedule)  # [M, 4]
         self._decoded: OrderedDict = OrderedDict()
         for s in self.sources:
@@ -106,7 +109,7 @@ class TrainingData(torch.utils.data.Dataset):
         if self.cache is not None and self.phase != "coae":
             sample["latents"] = torch.stack([self.cache.get(p["source"], p["episode"], v, p["frames"])
                                              for v in spec.views])  # [V, F, N, C]
-            if self.phase in ("svp", "cotrain"):  # the VLM still sees the head frame
+            if self.phase in ("svp", "cotrain") and self.head_frame:  # the VLM still sees the head frame
                 sample["head"] = self._frames(p["source"], p["episode"], spec.views[0], [p["f0"]])[0]
         else:
             sample["frames"] = torch.stack([self._frames(p["source"], p["episode"], v, p["frames"])

@@ -98,6 +98,23 @@ class AdaLNSingleBlock(nn.Module):
         return x
 
 
+class EncoderBlock(nn.Module):
+    """Pre-norm self-attention + MLP, unmodulated: the IDM's visual-context encoder, which has no
+    flow time to condition on (the same tokens serve all five Euler steps)."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float = 4.0):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, eps=1e-6)
+        self.attn = Attention(dim, heads)
+        self.norm2 = nn.LayerNorm(dim, eps=1e-6)
+        hidden = int(dim * mlp_ratio)
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # [B, S, D] -> [B, S, D]
+        x = x + self.attn(self.norm1(x))
+        return x + self.mlp(self.norm2(x))
+
+
 class FinalLayer(nn.Module):
     """adaLN-single output head (PixArt's T2IFinalLayer): shift/scale table, then a projection that
     the owning model zero-inits."""

@@ -14,7 +14,7 @@ from typing import Optional
 import torch
 from torch import nn
 
-from geact_server.models.blocks import AdaLNSingleBlock, FinalLayer, TimeEmbedder, init_linear
+from geact_server.models.blocks import AdaLNSingleBlock, EncoderBlock, FinalLayer, TimeEmbedder, init_linear
 from geact_server.models.idm_config import IDMConfig
 
 
@@ -29,6 +29,12 @@ class IDM(nn.Module):
         # Latent tokens keep their 512-d CoAE width; a learned (view, frame, position) embedding
         # in that space tells the cross-attention which token is which.
         self.ctx_pos = nn.Parameter(torch.zeros(cfg.context_tokens, c))
+        if cfg.context_blocks:  # [token, token - current token] -> width d -> self-attention -> back to c
+            self.ctx_in = nn.Linear(2 * c, d)
+            self.ctx_encoder = nn.ModuleList(EncoderBlock(d, cfg.heads, cfg.mlp_ratio)
+                                             for _ in range(cfg.context_blocks))
+            self.ctx_norm = nn.LayerNorm(d, eps=1e-6)
+            self.ctx_out = nn.Linear(d, c)  # zero-init: a residual on the latents, the identity at first
         self.t_embed = TimeEmbedder(d, cfg.freq_dim)
         self.embodiment = nn.Embedding(cfg.num_embodiments, d)
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 6 * d))
@@ -66,9 +72,15 @@ class IDM(nn.Module):
         nn.init.normal_(self.out.table, std=d**-0.5)
         nn.init.zeros_(self.out.proj.weight)
         nn.init.zeros_(self.out.proj.bias)
+        # Context encoder output zero: the IDM starts as the one without it, so an IDM trained
+        # without the encoder can be extended (recipes.checkpoints.extend_idm) and train on.
+        if self.cfg.context_blocks:
+            nn.init.zeros_(self.ctx_out.weight)
+            nn.init.zeros_(self.ctx_out.bias)
 
     def visual_context(self, current: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
-        """current [B, V, 1, N, C], future [B, V, 6, N, C] -> [B, V*7*N, C]."""
+        """current [B, V, 1, N, C], future [B, V, 6, N, C] -> what the cross-attention reads,
+        [B, V*7*N, C]: latents + positions (+ the context encoder's residual)."""
         cfg = self.cfg
         if not cfg.sees_future:
             future = torch.zeros_like(future)
@@ -76,7 +88,15 @@ class IDM(nn.Module):
         if tuple(z.shape[1:]) != (cfg.views, cfg.frames, cfg.tokens_per_frame, cfg.latent_channels):
             raise ValueError(f"IDM: visual latents expected [B, {cfg.views}, {cfg.frames}, "
                              f"{cfg.tokens_per_frame}, {cfg.latent_channels}], got {list(z.shape)}")
-        return z.reshape(z.shape[0], -1, z.shape[-1]) + self.ctx_pos
+        b = z.shape[0]
+        tokens = z.reshape(b, -1, z.shape[-1]) + self.ctx_pos  # [B, V*7*N, C]
+        if not cfg.context_blocks:
+            return tokens
+        delta = (z - current).reshape(b, -1, z.shape[-1])  # 0 on the current frame's own tokens
+        x = self.ctx_in(torch.cat([tokens, delta], dim=-1))  # [B, V*7*N, D]
+        for blk in self.ctx_encoder:
+            x = blk(x)
+        return tokens + self.ctx_out(self.ctx_norm(x))
 
     def condition(self, state: torch.Tensor, embodiment: torch.Tensor, ctx: torch.Tensor,
                   cache_kv: bool = True) -> "IDMCondition":

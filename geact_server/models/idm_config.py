@@ -30,6 +30,12 @@ class IDMConfig:
     # False: the action-only ablation (docs/results.md, "Does the planner pay?"): the same network,
     # but the predicted-future latents are replaced by zeros, so actions come from the current frame.
     sees_future: bool = True
+    # Self-attention blocks over the visual tokens before the action tokens read them (a sim-scale
+    # departure, docs/training.md "IDM context encoder"): each token enters with its change since
+    # the same token of the current frame, so "where did the arm go" is one subtraction away; their
+    # output is added back to the latents (zero at init). 0 = the paper's IDM: cross-attention K/V
+    # straight from the CoAE latents.
+    context_blocks: int = 0
 
     def __post_init__(self) -> None:
         o = "IDMConfig"
@@ -40,6 +46,7 @@ class IDMConfig:
         require(self.dense >= 1 and self.sparse >= 0, o, "dense/sparse", "dense >= 1, sparse >= 0",
                 (self.dense, self.sparse))
         require(self.num_embodiments >= 1, o, "num_embodiments", ">= 1", self.num_embodiments)
+        require(self.context_blocks >= 0, o, "context_blocks", ">= 0", self.context_blocks)
 
     @property
     def action_tokens(self) -> int:
@@ -54,4 +61,4 @@ class IDMConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "IDMConfig":
-        return cls(**d)
+        return cls(**d)  # a config written before context_blocks existed gets 0: the paper's IDM

@@ -95,6 +95,9 @@ class TrainConfig:
     embodiment: Optional[str] = option(None, "overrides info.json robot_type", panel=_DATA)
     latent_cache: Optional[str] = option(None, "folder of CoAE-encoded latents (phases after coae)", metavar="DIR",
                                          panel=_DATA)
+    samples: list[str] = option(factory=list, help="idm: also train on these folders of pre-encoded samples "
+                                "(recipes.oracle --dagger; geact_server/data/latent_samples.py), repeatable",
+                                flag="--samples", metavar="DIR", panel=_DATA)
     lpips: Optional[str] = option(None, "local LPIPS weights folder", metavar="DIR", panel=_COAE)
     teachers: dict = option(factory=dict, help="frozen alignment teacher (a local model folder, or NAME=vlm: the "
                             "preset VLM's own vision tower); repeatable", flag="--teacher", metavar="NAME=DIR",
@@ -192,7 +195,10 @@ class Trainer:
                 dist.barrier()
         self.data = TrainingData(self.sources, cfg.phase, self.policy.cfg.schedule, self.policy.norm,
                                  self.policy.cfg.embodiments, seed=cfg.seed, cfg=SampleConfig(),
-                                 latent_cache=cache, keep_decoded=cfg.keep_decoded)
+                                 latent_cache=cache, keep_decoded=cfg.keep_decoded,
+                                 head_frame=getattr(getattr(self.policy, "vlm", None), "sees_image", True))
+        if cfg.samples:
+            self.data = self._with_samples(self.data)
         self.sampler = ResumableSampler(len(self.data), cfg.batch, cfg.seed, self.rank, self.world)
         zero1 = cfg.zero1 if cfg.zero1 is not None else (cfg.preset == "paper" and self.world > 1)
         self.zero1 = bool(zero1 and self.world > 1)
@@ -219,6 +225,23 @@ class Trainer:
                     and torch.equal(old.delta_mask, st.delta_mask))
             if not keep:
                 self.policy.norm[emb] = st
+
+    def _with_samples(self, data):
+        """Demonstrations followed by the pre-encoded samples (DAgger), one sampler over both."""
+        from geact_server.data.cache import coae_hash
+        from geact_server.data.latent_samples import Concat, LatentSamples
+
+        if self.cfg.phase != "idm":
+            raise ValueError(f"TrainConfig.samples: only for phase idm, got phase {self.cfg.phase!r}")
+        if data.cache is None:  # pre-encoded samples batch with latents, not with decoded frames
+            raise ValueError("TrainConfig.samples: needs --latent-cache, so demonstrations come as latents too")
+        extra = LatentSamples(self.cfg.samples, self.policy.norm, self.policy.cfg.embodiments,
+                              coae_hash(self.policy.coae), seed=self.cfg.seed,
+                              action_dim=self.policy.cfg.idm.action_dim)
+        if self.rank == 0:
+            print(f"note: {len(data)} demonstration samples + {len(extra)} pre-encoded samples from "
+                  f"{self.cfg.samples}", file=sys.stderr, flush=True)
+        return Concat([data, extra])
 
     def _build_phase(self):
         cfg, p = self.cfg, self.policy

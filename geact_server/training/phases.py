@@ -23,6 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from geact_proto import IMAGE_SIZE
+
 from geact_server.objectives.action_flow import action_fm_loss
 from geact_server.objectives.kaso import KasoBatch, KasoConfig, kaso_step
 from geact_server.objectives.meanflow import meanflow_loss, shift_time
@@ -58,7 +60,12 @@ def latents_of(policy, batch: dict, device) -> torch.Tensor:
 
 
 def head_frames(batch: dict) -> torch.Tensor:
-    return batch["head"] if "head" in batch else batch["frames"][:, 0, 0]  # view slot 0 = head view, f0
+    """The VLM's head view at f0; black frames when the data skipped it (a text-only VLM)."""
+    if "head" in batch:
+        return batch["head"]
+    if "frames" in batch:
+        return batch["frames"][:, 0, 0]  # view slot 0 = head view, f0
+    return torch.zeros(len(batch["instruction"]), *IMAGE_SIZE, 3, dtype=torch.uint8)
 
 
 # ----------------------------------------------------------------------------- CoAE
@@ -327,9 +334,10 @@ class IDMLoss(nn.Module):
         t, sigma, lvl = d[:, 0], d[:, 1], d[:, 2]
         eps = d[:, 3:3 + na].reshape(-1, cfg.action_tokens, cfg.action_dim)
         noise = d[:, 3 + na:].reshape(-1, *ctx_shape)
-        ctx = self.idm.visual_context(z[:, :, :1], z[:, :, 1:])  # [B, V*7*N, C] (+ learned positions)
-        aug = blur_latents(ctx - self.idm.ctx_pos, self.grid, sigma) + lvl[:, None, None] * noise
-        ctx = aug + self.idm.ctx_pos
+        # augment the latents themselves (before any context encoder reads them): [B, V*7*N, C]
+        flat = z.reshape(z.shape[0], -1, z.shape[-1])
+        z = (blur_latents(flat, self.grid, sigma) + lvl[:, None, None] * noise).reshape(z.shape)
+        ctx = self.idm.visual_context(z[:, :, :1], z[:, :, 1:])
         loss = action_fm_loss(self.idm, actions, dim_mask, state, embodiment, ctx, t=t, eps=eps)
         return {"loss": loss}
 

@@ -89,3 +89,35 @@ def test_idm_ignores_nothing_it_should_see():
     v2 = idm(acts, t, state, emb, idm.visual_context(cur, fut + 1))
     v3 = idm(acts, t, state, emb + 1, idm.visual_context(cur, fut))
     assert not torch.allclose(v1, v2) and not torch.allclose(v1, v3)
+
+
+def test_context_encoder_reads_where_each_token_moved():
+    """IDMConfig.context_blocks: the encoded context is [B, tokens, width]; it changes when only a
+    future token moves (the delta feature), and the K/V cache still gives the plain sampler's actions."""
+    import dataclasses
+
+    cfg = dataclasses.replace(TINY, context_blocks=1)
+    torch.manual_seed(0)
+    idm = IDM(cfg)
+    cur, fut, acts, dmask, state, emb = _batch()
+    ctx = idm.visual_context(cur, fut)
+    assert ctx.shape == (2, cfg.context_tokens, cfg.latent_channels)
+    torch.nn.init.normal_(idm.ctx_out.weight, std=0.1)  # past init (zero residual): the encoder speaks
+    ctx = idm.visual_context(cur, fut)
+    moved = fut.clone()
+    moved[:, 0, 2, 5] += 1.0  # one token of one future frame
+    assert not torch.allclose(idm.visual_context(cur, moved), ctx)
+    noise = torch.randn(2, cfg.action_tokens, cfg.action_dim)
+    a = sample_actions(idm, state, emb, ctx, noise=noise, cache_context=True)
+    b = sample_actions(idm, state, emb, ctx, noise=noise, cache_context=False)
+    torch.testing.assert_close(a, b)
+    torch.nn.init.normal_(idm.out.proj.weight, std=0.02)  # zero-init head: no gradient reaches the encoder
+    loss = action_fm_loss(idm, acts, dmask, state, emb, idm.visual_context(cur, fut))
+    loss.backward()
+    assert idm.ctx_in.weight.grad is not None and idm.ctx_in.weight.grad.abs().sum() > 0
+
+
+def test_a_config_without_context_blocks_loads_as_the_paper_idm():
+    d = TINY.to_dict()
+    d.pop("context_blocks")
+    assert IDMConfig.from_dict(d).context_blocks == 0
