@@ -48,7 +48,8 @@ def tasks(tag: Optional[str] = typer.Option(None, help="only tasks with this tag
 
 @app.command()
 def simulate(task: str = typer.Option(..., "--task", help="a name from `robot_client tasks`"),
-             policy: str = typer.Option("scripted", help="scripted | remote"),
+             policy: str = typer.Option("scripted", help="scripted | expert (re-plans every chunk from the sim "
+                                        "state; pick family, the others run scripted) | remote"),
              server: str = typer.Option("http://127.0.0.1:8000", help="gateway URL for --policy remote"),
              zenoh: Optional[str] = typer.Option(None, help="Zenoh endpoint of the gateway (instead of HTTP)"),
              openpi: Optional[str] = typer.Option(None, help="HOST:PORT of an openpi websocket (the gateway's "
@@ -63,13 +64,13 @@ def simulate(task: str = typer.Option(..., "--task", help="a name from `robot_cl
              token: Optional[str] = typer.Option(None, envvar="GEACT_API_TOKEN"),
              ood: Optional[str] = typer.Option(None, help="lighting,texture,distractors=N,positions=S"),
              future: bool = typer.Option(False, help="ask the server for predicted frames (shown in --video)"),
-             headless: bool = typer.Option(False, help="scripted only: skip rendering (black views)"),
+             headless: bool = typer.Option(False, help="scripted/expert only: skip rendering (black views)"),
              rerun: Optional[str] = typer.Option(None, help="write a Rerun recording here (.rrd): views, imagined "
                                                  "frames, executed and planned actions, state, stage timings, "
                                                  "outcome; one timeline per episode (needs the `rerun` extra)"),
              rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="stream the same recording to a Rerun "
                                               "viewer started for this run (needs a display)")) -> None:
-    """Run episodes of a task under the scripted expert or a remote GE-Act server."""
+    """Run episodes of a task under the scripted expert, the re-planning expert or a remote GE-Act server."""
     from robot_client.control.loop import LoopConfig
     from robot_client.control.run import RunConfig, run
     from robot_client.tasks import get_task
@@ -177,6 +178,8 @@ def record(task: str = typer.Option(..., "--task", help="a name from `robot_clie
 
 @app.command("eval")
 def eval_(suite: str = typer.Option(..., help="pick | place | push | pass | grounding | ood | stress | all"),
+          policy: str = typer.Option("remote", help="remote (a gateway: --server or --zenoh) | expert (the "
+                                     "in-process re-planning expert: no gateway; task suites only)"),
           server: Optional[str] = typer.Option(None, help="gateway URL (HTTP POST /act); or --zenoh"),
           zenoh: Optional[str] = typer.Option(None, help="Zenoh endpoint of the gateway; or --server"),
           episodes: int = typer.Option(10, min=1, help="episodes per task (seeds S .. S+N-1)"),
@@ -188,9 +191,10 @@ def eval_(suite: str = typer.Option(..., help="pick | place | push | pass | grou
           execute_n: Optional[int] = typer.Option(None, help="override the chunk's execute_n"),
           timeout: float = typer.Option(10.0, help="seconds per policy call"),
           token: Optional[str] = typer.Option(None, envvar="GEACT_API_TOKEN")) -> None:
-    """Evaluate a remote GE-Act server on a fixed suite: success rate with 95% Wilson intervals, Follow
-    Score, steps and call latency per task; writes results.json (schema geact-eval/1), results.md,
-    results.png into --out. Exit status 2 when any episode ended with an error."""
+    """Evaluate a remote GE-Act server (or, with --policy expert, the re-planning expert) on a fixed
+    suite: success rate with 95% Wilson intervals, Follow Score, steps and call latency per task; writes
+    results.json (schema geact-eval/1), results.md, results.png into --out. Exit status 2 when any
+    episode ended with an error."""
     import sys
     from pathlib import Path
 
@@ -200,8 +204,9 @@ def eval_(suite: str = typer.Option(..., help="pick | place | push | pass | grou
     from robot_client.eval.run import EvalConfig, run_suite
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     try:
-        cfg = EvalConfig(suite=suite, server=server, zenoh=zenoh, episodes=episodes, seed=seed, tasks=tuple(only),
-                         loop=LoopConfig(async_mode=async_mode, execute_n=execute_n), timeout_s=timeout, token=token)
+        cfg = EvalConfig(suite=suite, policy=policy, server=server, zenoh=zenoh, episodes=episodes, seed=seed,
+                         tasks=tuple(only), loop=LoopConfig(async_mode=async_mode, execute_n=execute_n),
+                         timeout_s=timeout, token=token)
         cfg.cases()
     except ValueError as e:
         raise typer.BadParameter(str(e)) from None

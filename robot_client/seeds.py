@@ -29,3 +29,14 @@ def eval_seeds(seed: int, episodes: int) -> list[int]:
             f"{RECORD_SEED_BASE} are reserved for `robot_client record` demonstrations), got --seed {seed} "
             f"with --episodes {episodes}, i.e. seeds {seed}..{last}")
     return list(range(seed, seed + episodes))
+
+
+def training_seeds(seed: int, episodes: int) -> list[int]:
+    """Seeds for collecting training data by other means than `record` (DAgger rollouts,
+    recipes/oracle.py --dagger): the recording half only, so no evaluation scene is trained on."""
+    if episodes < 1:
+        raise ValueError(f"--episodes: expected >= 1, got {episodes}")
+    if seed < RECORD_SEED_BASE:
+        raise ValueError(f"--seed: expected a training seed >= RECORD_SEED_BASE = {RECORD_SEED_BASE} (seeds below "
+                         f"it are held out for evaluation), got --seed {seed}")
+    return list(range(seed, seed + episodes))

@@ -141,6 +141,15 @@ class Concat(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return int(self.offsets[-1])
 
+    @property
+    def norm(self) -> dict[str, NormStats]:
+        return self.parts[0].norm
+
+    @norm.setter
+    def norm(self, value: dict[str, NormStats]) -> None:  # a resumed run installs its saved stats in every part
+        for p in self.parts:
+            p.norm = value
+
     def __getitem__(self, key) -> dict:
         row, position = key
         i = int(np.searchsorted(self.offsets, row, side="right") - 1)

@@ -98,6 +98,9 @@ class TrainConfig:
     samples: list[str] = option(factory=list, help="idm: also train on these folders of pre-encoded samples "
                                 "(recipes.oracle --dagger; geact_server/data/latent_samples.py), repeatable",
                                 flag="--samples", metavar="DIR", panel=_DATA)
+    samples_share: float = option(0.5, "idm with --samples: about this fraction of the draws comes from them (they "
+                                  "are repeated or not; a few hundred DAgger states would else drown in "
+                                  "demonstrations)", min=0.01, max=0.99, panel=_DATA)
     lpips: Optional[str] = option(None, "local LPIPS weights folder", metavar="DIR", panel=_COAE)
     teachers: dict = option(factory=dict, help="frozen alignment teacher (a local model folder, or NAME=vlm: the "
                             "preset VLM's own vision tower); repeatable", flag="--teacher", metavar="NAME=DIR",
@@ -238,10 +241,13 @@ class Trainer:
         extra = LatentSamples(self.cfg.samples, self.policy.norm, self.policy.cfg.embodiments,
                               coae_hash(self.policy.coae), seed=self.cfg.seed,
                               action_dim=self.policy.cfg.idm.action_dim)
+        share = self.cfg.samples_share
+        repeat = max(1, round(share / (1 - share) * len(data) / len(extra)))
         if self.rank == 0:
+            got = repeat * len(extra) / (len(data) + repeat * len(extra))
             print(f"note: {len(data)} demonstration samples + {len(extra)} pre-encoded samples from "
-                  f"{self.cfg.samples}", file=sys.stderr, flush=True)
-        return Concat([data, extra])
+                  f"{self.cfg.samples} (repeated {repeat}x: {got:.0%} of the draws)", file=sys.stderr, flush=True)
+        return Concat([data] + [extra] * repeat)
 
     def _build_phase(self):
         cfg, p = self.cfg, self.policy

@@ -5,17 +5,22 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional
 
+from robot_client.control.expert_policy import ExpertPolicy
 from robot_client.control.loop import LoopConfig, SimLoop
 from robot_client.control.metrics import EpisodeResult, summarize
 from robot_client.control.policy import RemotePolicy, ScriptedPolicy
 from robot_client.sim.env import VIEWS, SimEnv
 from robot_client.tasks import OOD, get_task
 
+POLICIES = ("scripted", "expert", "remote")
+# The in-process experts read the sim, not pixels: they need no server and no rendering.
+LOCAL_POLICIES = {"scripted": ScriptedPolicy, "expert": ExpertPolicy}
+
 
 @dataclass(frozen=True)
 class RunConfig:
     task: str
-    policy: str = "scripted"  # scripted | remote
+    policy: str = "scripted"  # scripted | expert (re-plans every chunk) | remote
     server: str = "http://127.0.0.1:8000"
     zenoh: Optional[str] = None  # a Zenoh endpoint (e.g. tcp/127.0.0.1:7447): talk Zenoh, not HTTP
     openpi: Optional[str] = None  # HOST:PORT of an openpi websocket: talk through openpi-client
@@ -26,14 +31,14 @@ class RunConfig:
     ood: OOD = OOD()
     timeout_s: float = 10.0
     token: Optional[str] = None
-    render: bool = True  # False: headless scripted runs (black frames in the observation)
+    render: bool = True  # False: headless scripted/expert runs (black frames in the observation)
     return_future: bool = False
     rerun: Optional[str] = None  # write a Rerun recording (.rrd) here
     rerun_spawn: bool = False  # and/or stream it to a Rerun viewer started for this run
 
     def __post_init__(self) -> None:
-        if self.policy not in ("scripted", "remote"):
-            raise ValueError(f"policy: expected scripted|remote, got {self.policy!r}")
+        if self.policy not in POLICIES:
+            raise ValueError(f"policy: expected {'|'.join(POLICIES)}, got {self.policy!r}")
         if self.episodes < 1:
             raise ValueError(f"episodes: expected >= 1, got {self.episodes}")
         if self.policy == "remote" and not self.render:
@@ -43,7 +48,7 @@ class RunConfig:
             parse_address(self.openpi)
             if self.policy != "remote" or self.zenoh:
                 raise ValueError("--openpi drives a remote policy over openpi's websocket: not with --zenoh "
-                                 "or --policy scripted")
+                                 "or --policy scripted|expert")
             if self.return_future:
                 raise ValueError("--openpi: the openpi protocol carries no predicted frames (drop --future)")
 
@@ -69,7 +74,7 @@ def run_episode(cfg: RunConfig, seed: int, client=None, video=None, recorder=Non
     episode = get_task(cfg.task).episode(seed, cfg.ood)
     env = SimEnv(episode.scene, render=cfg.render or video is not None or recorder is not None)
     resolve = _resolver(episode)
-    policy = (ScriptedPolicy(env, resolve, seed=seed) if cfg.policy == "scripted"
+    policy = (LOCAL_POLICIES[cfg.policy](env, resolve, seed=seed) if cfg.policy in LOCAL_POLICIES
               else RemotePolicy(client, return_future=cfg.return_future))
     loop = SimLoop(env, policy, resolve, cfg.loop, video=video, recorder=recorder)
     try:

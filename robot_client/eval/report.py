@@ -3,8 +3,9 @@
 results.json, one object:
   schema            "geact-eval/1" (a reader checks this first; a change of meaning bumps it)
   suite             pick | place | push | pass | grounding | ood | stress | all
-  transport         "http" | "zenoh";  server: the gateway URL or null;  zenoh: the endpoint or null
-  model             the server's model name from GET /metadata (HTTP), else null
+  transport         "http" | "zenoh" | "in-process" (--policy expert: no gateway, server and zenoh null)
+                    server: the gateway URL or null;  zenoh: the endpoint or null
+  model             the server's model name from GET /metadata (HTTP), "replan-expert" in-process, else null
   episodes, seed    N and S: every case ran seeds S, S+1, ..., S+N-1
   record_seed_base  RECORD_SEED_BASE: evaluation seeds are all below it (robot_client/seeds.py)
   started, wall_s   local start time (ISO 8601) and the run's wall-clock seconds
@@ -76,7 +77,8 @@ def macro(rows: list[dict]) -> list[dict]:
 
 
 def document(cfg, rows: list[dict], *, model: Optional[str], started: str, wall_s: float) -> dict:
-    return {"schema": SCHEMA, "suite": cfg.suite, "transport": "zenoh" if cfg.zenoh else "http",
+    transport = "in-process" if cfg.policy == "expert" else "zenoh" if cfg.zenoh else "http"
+    return {"schema": SCHEMA, "suite": cfg.suite, "transport": transport,
             "server": cfg.server if not cfg.zenoh else None, "zenoh": cfg.zenoh, "model": model,
             "episodes": cfg.episodes, "seed": cfg.seed, "record_seed_base": RECORD_SEED_BASE,
             "started": started, "wall_s": round(wall_s, 2), "tasks": rows, "macro": macro(rows)}
@@ -94,10 +96,10 @@ def _ms(lat: dict) -> str:
 
 
 def markdown(doc: dict) -> str:
-    where = doc["server"] or f"zenoh {doc['zenoh']}"
+    where = "in-process" if doc["transport"] == "in-process" else f"at {doc['server'] or 'zenoh ' + doc['zenoh']}"
     seeds = f"{doc['seed']}..{doc['seed'] + doc['episodes'] - 1}"
     out = [f"# robot_client eval: suite `{doc['suite']}`", "",
-           f"Policy at {where} (model {doc['model'] or 'unknown'}), {doc['episodes']} episode(s) per row, "
+           f"Policy {where} (model {doc['model'] or 'unknown'}), {doc['episodes']} episode(s) per row, "
            f"seeds {seeds}, started {doc['started']}, {doc['wall_s']:.0f} s. Intervals: 95% Wilson.", "",
            "| task | family | OOD | n | success rate [95% CI] | Follow Score | mean steps | latency p50 / p90 (ms) "
            "| errors |", "|---|---|---|---:|---|---:|---:|---:|---:|"]

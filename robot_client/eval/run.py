@@ -1,8 +1,10 @@
-"""Runs a suite over the remote policy path and returns the results.json document.
+"""Runs a suite over the remote policy path (or the in-process re-planning expert) and returns the
+results.json document.
 
 Every episode goes through the functions `simulate --policy remote` and `stress --policy remote`
 use (control.run.run_episode, stress.harness.run_trial) with one shared client, so an eval number
-and a simulate number for the same task and seed are the same measurement.
+and a simulate number for the same task and seed are the same measurement; `--policy expert` runs
+`simulate --policy expert`'s episodes, headless (the expert reads the sim, not pixels).
 """
 
 from __future__ import annotations
@@ -12,15 +14,20 @@ import time
 from dataclasses import dataclass
 from typing import Optional, Protocol
 
+from robot_client.control.expert_policy import MODEL as EXPERT_MODEL
 from robot_client.control.loop import LoopConfig
 from robot_client.control.metrics import EpisodeResult
 from robot_client.control.run import RunConfig, policy_client, run_episode
 from robot_client.eval import report
-from robot_client.eval.suites import SUITES, Case, select, suite_cases
+from robot_client.eval.suites import FAMILY_SUITES, SUITES, Case, select, suite_cases
 from robot_client.seeds import eval_seeds
 from robot_client.stress.harness import run_trial
 
 log = logging.getLogger("robot_client")
+
+POLICIES = ("remote", "expert")
+# The stress harness drives only the scripted and remote policies; `ood` holds pick tasks only.
+EXPERT_SUITES = (*FAMILY_SUITES, "ood")
 
 
 class Progress(Protocol):
@@ -40,14 +47,26 @@ class EvalConfig:
     loop: LoopConfig = LoopConfig()
     timeout_s: float = 10.0
     token: Optional[str] = None
+    policy: str = "remote"  # remote: the gateway at server / zenoh; expert: the in-process re-planning expert
 
     def __post_init__(self) -> None:
         if self.suite not in SUITES:
             raise ValueError(f"--suite: expected one of {list(SUITES)}, got {self.suite!r}")
-        if bool(self.server) == bool(self.zenoh):
+        if self.policy not in POLICIES:
+            raise ValueError(f"--policy: expected {'|'.join(POLICIES)}, got {self.policy!r}")
+        if self.policy == "expert":
+            self._check_expert()
+        elif bool(self.server) == bool(self.zenoh):
             got = "both" if self.server else "neither"
             raise ValueError(f"--server/--zenoh: expected exactly one (a gateway URL or a Zenoh endpoint), got {got}")
         eval_seeds(self.seed, self.episodes)  # refuses recording seeds before anything runs
+
+    def _check_expert(self) -> None:
+        if self.server or self.zenoh:
+            got = " and ".join(f"{k} {v}" for k, v in (("--server", self.server), ("--zenoh", self.zenoh)) if v)
+            raise ValueError(f"--server/--zenoh: --policy expert runs in-process, expected neither, got {got}")
+        if self.suite not in EXPERT_SUITES:
+            raise ValueError(f"--suite: --policy expert runs the task suites {list(EXPERT_SUITES)}, got {self.suite!r}")
 
     @property
     def seeds(self) -> list[int]:
@@ -61,8 +80,9 @@ def _episode(cfg: EvalConfig, case: Case, seed: int, client) -> EpisodeResult:
     try:
         if case.kind == "stress":
             return run_trial(case.target, seed, policy="remote", client=client, loop_cfg=cfg.loop, ood=case.ood_spec())
-        rc = RunConfig(task=case.target, policy="remote", server=cfg.server or "", zenoh=cfg.zenoh, seed=seed,
-                       loop=cfg.loop, ood=case.ood_spec(), timeout_s=cfg.timeout_s, token=cfg.token)
+        rc = RunConfig(task=case.target, policy=cfg.policy, server=cfg.server or "", zenoh=cfg.zenoh, seed=seed,
+                       loop=cfg.loop, ood=case.ood_spec(), timeout_s=cfg.timeout_s, token=cfg.token,
+                       render=cfg.policy == "remote")
         return run_episode(rc, seed, client)
     except Exception as e:  # one broken episode is a recorded error, not a lost evaluation
         log.warning("%s seed %d: %s: %s", case.name, seed, type(e).__name__, e)
@@ -80,13 +100,13 @@ def _model(client) -> Optional[str]:
 def run_suite(cfg: EvalConfig, progress: Optional[Progress] = None, client=None) -> dict:
     """Run every case of the suite on cfg.seeds; returns the results.json document (report.py)."""
     cases, seeds = cfg.cases(), cfg.seeds
-    own = client is None
+    own = client is None and cfg.policy == "remote"
     if own:
         client = policy_client(cfg.server, cfg.zenoh, cfg.timeout_s, cfg.token, cfg.loop.robot_id)
     t0, started = time.monotonic(), time.strftime("%Y-%m-%dT%H:%M:%S%z")
     rows = []
     try:
-        model = _model(client)
+        model = EXPERT_MODEL if cfg.policy == "expert" else _model(client)
         for case in cases:
             if progress:
                 progress.start(case, len(seeds))

@@ -1,4 +1,4 @@
-"""The robot_client CLI: tasks listing, scripted simulate --json, stress --json, helpful errors."""
+"""The robot_client CLI: tasks listing, scripted and expert simulate --json, stress --json, helpful errors."""
 
 from __future__ import annotations
 
@@ -26,6 +26,23 @@ def test_simulate_scripted_json():
     doc = json.loads(out.stdout)
     assert doc["success_rate"] == 1.0 and doc["follow_score"] == 1.0
     assert doc["per_episode"][0]["seed"] == 3
+
+
+def test_simulate_expert_json():
+    out = runner.invoke(app, ["simulate", "--task", "pick-blue-cube-right", "--policy", "expert", "--headless",
+                              "--json", "--seed", "5"])
+    assert out.exit_code == 0, out.output
+    doc = json.loads(out.stdout)
+    assert doc["success_rate"] == 1.0 and doc["follow_score"] == 1.0
+    assert doc["per_episode"][0]["calls"] >= 3  # re-planned every chunk
+
+
+def test_simulate_policy_errors():
+    out = runner.invoke(app, ["simulate", "--task", "pick-red-cube-left", "--policy", "expret"])
+    assert out.exit_code != 0 and "scripted|expert|remote" in out.output and "expret" in out.output
+    out = runner.invoke(app, ["simulate", "--task", "pick-red-cube-left", "--policy", "expert", "--openpi",
+                              "127.0.0.1:9"])
+    assert out.exit_code != 0 and "--openpi" in out.output
 
 
 def test_unknown_task_suggests():

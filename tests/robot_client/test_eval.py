@@ -16,6 +16,7 @@ from typer.testing import CliRunner
 from geact_proto.client import HttpPolicyClient
 
 from robot_client.cli import app
+from robot_client.control.expert_policy import MODEL as EXPERT_MODEL
 from robot_client.control.loop import LoopConfig
 from robot_client.eval.progress import EvalProgress
 from robot_client.eval.run import EvalConfig, run_suite
@@ -101,6 +102,42 @@ def test_eval_option_errors(tmp_path):
     (tmp_path / "file").write_text("")
     r = runner.invoke(app, ["eval", "--suite", "pick", "--server", "http://h", "--out", str(tmp_path / "file")])
     assert r.exit_code != 0 and "--out" in r.output
+
+
+def test_eval_expert_options(tmp_path):
+    """--policy expert runs in-process: a gateway address is a mistake, and stress needs the harness's
+    policies (scripted, remote)."""
+    with pytest.raises(ValueError, match=r"--policy: expected remote\|expert, got 'scripted'"):
+        EvalConfig("pick", policy="scripted")
+    for kw, got in ((dict(server="http://h"), "--server http://h"), (dict(zenoh="tcp/h:7447"), "--zenoh tcp/h:7447")):
+        with pytest.raises(ValueError, match="--server/--zenoh: --policy expert runs in-process, expected neither"
+                           ) as e:
+            EvalConfig("pick", policy="expert", **kw)
+        assert str(e.value).endswith(f"got {got}")
+    for suite in ("stress", "all"):
+        with pytest.raises(ValueError, match=f"--suite: --policy expert runs the task suites .*got '{suite}'"):
+            EvalConfig(suite, policy="expert")
+    assert EvalConfig("grounding", policy="expert").seeds == list(range(10))
+    r = runner.invoke(app, ["eval", "--policy", "expert", "--suite", "pick", "--server", "http://h",
+                            "--out", str(tmp_path)])
+    assert r.exit_code != 0 and "--server" in r.output and "neither" in r.output
+
+
+def test_eval_cli_expert(tmp_path):
+    out = tmp_path / "eval"
+    r = runner.invoke(app, ["eval", "--policy", "expert", "--suite", "pick", "--task", "pick-green-cube-left",
+                            "--episodes", "2", "--seed", "3", "--out", str(out), "--json"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert doc == json.loads((out / "results.json").read_text())
+    assert (doc["transport"], doc["server"], doc["zenoh"], doc["model"]) == ("in-process", None, None, EXPERT_MODEL)
+    (t,) = doc["tasks"]
+    assert t["seeds"] == [3, 4] and t["successes"] == 2 and t["errors"] == []
+    assert t["wilson95"] == [round(wilson(2, 2)[0], 4), 1.0]
+    assert t["calls"] >= 6 and t["failed_calls"] == t["rejected_chunks"] == 0  # a plan per chunk
+    md = (out / "results.md").read_text()
+    assert "Policy in-process (model replan-expert)" in md
+    assert "| pick-green-cube-left | pick | - | 2 | 100% [34%, 100%] |" in md
 
 
 def _default(command: str, param: str):
