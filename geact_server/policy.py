@@ -228,17 +228,16 @@ class Policy(nn.Module):
     @torch.no_grad()
     def inverse_dynamics(self, current: torch.Tensor, future: torch.Tensor, state: torch.Tensor,
                          embodiments: Sequence[str], generator: Optional[torch.Generator] = None,
-                         noise_scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+                         noise_scale: Optional[float] = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Stage `idm`: latents + raw proprio [B, 32] (zero-padded) -> de-normalized dense
         [B, 52, 32] and sparse [B, 2, 32] actions (still padded; unpad per embodiment).
-        `noise_scale` scales the sampler's initial noise (0: the flow's deterministic mode-seeking
-        path; measured as a gate in recipes/oracle.py)."""
+        `noise_scale` scales the sampler's initial noise (None: the checkpoint's cfg.idm_noise)."""
         norms = [self.norm[e] for e in embodiments]
         s = torch.stack([n.normalize_state(st) for n, st in zip(norms, state.float().cpu())]).to(self.device)
         ids = torch.tensor([self.cfg.embodiment_id(e) for e in embodiments], device=self.device)
         icfg = self.idm.cfg
         noise = torch.randn(s.shape[0], icfg.action_tokens, icfg.action_dim, device=s.device,
-                            generator=generator) * noise_scale
+                            generator=generator) * (self.cfg.idm_noise if noise_scale is None else noise_scale)
         with self._autocast():
             a = self._core("inverse_dynamics")(current.to(self.device), future.to(self.device), s, ids, noise)
         a = torch.stack([n.denormalize_actions(x, st) for n, x, st in zip(norms, a.float().cpu(), state.float().cpu())])

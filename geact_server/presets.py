@@ -33,6 +33,10 @@ class PolicyConfig:
     meanflow: MeanFlowConfig = field(default_factory=MeanFlowConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     idm_steps: int = 5  # Euler steps at deployment (App. B.6)
+    # Scale of the IDM sampler's initial noise at deployment: 1 samples the learned action
+    # distribution (the paper); 0 integrates the flow from its mean, one deterministic chunk
+    # (docs/results.md "Gates" measures both in closed loop).
+    idm_noise: float = 1.0
     embodiments: tuple[str, ...] = tuple(EMBODIMENTS)  # index = the IDM's embodiment id
     # "absolute" joint targets, or "delta-joints": arm joints as offsets from the chunk's start
     # state, grippers absolute (geact_server/normalization.py says why and what it measured)
@@ -57,6 +61,7 @@ class PolicyConfig:
         require(len(self.embodiments) <= i.num_embodiments, o, "embodiments",
                 f"at most idm.num_embodiments={i.num_embodiments}", self.embodiments)
         require(self.idm_steps >= 1, o, "idm_steps", ">= 1", self.idm_steps)
+        require(0.0 <= self.idm_noise <= 1.0, o, "idm_noise", "in [0, 1]", self.idm_noise)
         require(self.action_frame in ACTION_FRAMES, o, "action_frame", f"one of {ACTION_FRAMES}", self.action_frame)
 
     def embodiment_id(self, name: str) -> int:
@@ -65,7 +70,7 @@ class PolicyConfig:
     def to_dict(self) -> dict:
         return {"name": self.name, "coae": self.coae.to_dict(), "vlm": self.vlm.to_dict(), "svp": self.svp.to_dict(),
                 "idm": self.idm.to_dict(), "meanflow": self.meanflow.to_dict(), "schedule": self.schedule.to_dict(),
-                "idm_steps": self.idm_steps, "embodiments": list(self.embodiments),
+                "idm_steps": self.idm_steps, "idm_noise": self.idm_noise, "embodiments": list(self.embodiments),
                 "action_frame": self.action_frame}
 
     @classmethod
@@ -73,7 +78,8 @@ class PolicyConfig:
         return cls(name=d["name"], coae=CoAEConfig.from_dict(d["coae"]), vlm=VLMConfig.from_dict(d["vlm"]),
                    svp=SVPConfig.from_dict(d["svp"]), idm=IDMConfig.from_dict(d["idm"]),
                    meanflow=MeanFlowConfig(**d["meanflow"]), schedule=ScheduleConfig(**d["schedule"]),
-                   idm_steps=int(d["idm_steps"]), embodiments=tuple(d["embodiments"]),
+                   idm_steps=int(d["idm_steps"]), idm_noise=float(d.get("idm_noise", 1.0)),
+                   embodiments=tuple(d["embodiments"]),
                    action_frame=d.get("action_frame", "absolute"))  # absent in checkpoints before it existed
 
 

@@ -95,7 +95,7 @@ class _Harness:
     """What the model-driven policies share: the in-process model, a cloned sim for true futures,
     the expert's per-episode state, and the DAgger writer."""
 
-    def __init__(self, env: SimEnv, goal, model: Policy, seed: int, noise_scale: float,
+    def __init__(self, env: SimEnv, goal, model: Policy, seed: int, noise_scale: Optional[float],
                  dagger: Optional[SampleWriter]):
         self.env, self.goal, self.model, self.noise_scale, self.dagger = env, goal, model, noise_scale, dagger
         self.gen = torch.Generator().manual_seed(seed)
@@ -188,7 +188,7 @@ class ModelPolicy(_Harness):
         return self.act_from(obs, current, future, t0, timing)
 
 
-def make_policy(kind: str, env: SimEnv, episode, model: Optional[Policy], seed: int, noise_scale: float,
+def make_policy(kind: str, env: SimEnv, episode, model: Optional[Policy], seed: int, noise_scale: Optional[float],
                 dagger: Optional[SampleWriter]):
     if kind == "expert":
         return ExpertPolicy(env, lambda _i: episode.goal, seed=seed)
@@ -197,14 +197,14 @@ def make_policy(kind: str, env: SimEnv, episode, model: Optional[Policy], seed: 
 
 
 def run_episode(kind: str, task: str, seed: int, model: Optional[Policy], ood: OOD = OOD(),
-                noise_scale: float = 1.0, dagger: Optional[SampleWriter] = None,
-                execute_n: int = EXECUTE_N) -> EpisodeResult:
+                noise_scale: Optional[float] = None, dagger: Optional[SampleWriter] = None,
+                execute_n: int = EXECUTE_N, max_steps: Optional[int] = None) -> EpisodeResult:
     episode = get_task(task).episode(seed, ood)
     env = SimEnv(episode.scene, render=kind != "expert")
     policy = make_policy(kind, env, episode, model, seed, noise_scale, dagger)
     loop = SimLoop(env, policy, lambda _i: episode.goal, LoopConfig(execute_n=execute_n))
     try:
-        res = loop.run(episode)
+        res = loop.run(episode, max_steps=max_steps)
     finally:
         loop.close()
         if hasattr(policy, "close"):
@@ -228,8 +228,9 @@ class _Doc:
 
 
 def run_suite(kind: str, checkpoint: Optional[str], suite: str = "pick", episodes: int = 20, seed: int = 0,
-              tasks: tuple[str, ...] = (), ood: Optional[str] = None, noise_scale: float = 1.0,
-              dagger: Optional[str] = None, progress=None) -> dict:
+              tasks: tuple[str, ...] = (), ood: Optional[str] = None, noise_scale: Optional[float] = None,
+              dagger: Optional[str] = None, progress=None, max_steps: Optional[int] = None) -> dict:
+    """`max_steps` cuts every episode short (the tests); None keeps each task's own limit."""
     if kind not in POLICIES:
         raise ValueError(f"--policy: expected one of {list(POLICIES)}, got {kind!r}")
     if kind != "expert" and not checkpoint:
@@ -238,6 +239,8 @@ def run_suite(kind: str, checkpoint: Optional[str], suite: str = "pick", episode
         raise ValueError("--dagger: the expert visits only its own states; use oracle-future or model")
     model = Policy.from_checkpoint(checkpoint, components=("vlm", "coae", "svp", "idm")) if kind != "expert" else None
     writer = SampleWriter(dagger, "aloha", coae_hash(model.coae)) if dagger else None
+    if model is not None and noise_scale is None:
+        noise_scale = model.cfg.idm_noise
     cases = select(suite_cases(suite), tasks)
     # DAgger labels training data, so it runs on training seeds; gates run on held-out ones.
     seeds = training_seeds(seed, episodes) if dagger else eval_seeds(seed, episodes)
@@ -250,7 +253,7 @@ def run_suite(kind: str, checkpoint: Optional[str], suite: str = "pick", episode
         results = []
         for s in seeds:
             results.append(run_episode(kind, case.target, s, model, case.ood_spec() if case.ood else spec,
-                                       noise_scale, writer))
+                                       noise_scale, writer, max_steps=max_steps))
             if progress:
                 progress.episode(case, results[-1])
         rows.append(report.case_record(case, results))
@@ -274,7 +277,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                     help="first seed: held out (< 1,000,000) for a gate, a training seed with --dagger")
     ap.add_argument("--task", action="append", default=[], help="only these tasks (repeatable)")
     ap.add_argument("--ood", default=None, help="one OOD switch for every case, as robot_client spells it")
-    ap.add_argument("--noise-scale", type=float, default=1.0, help="IDM sampler noise (1 = as served)")
+    ap.add_argument("--noise-scale", type=float, default=None,
+                    help="IDM sampler noise (default: the checkpoint's idm_noise, as served)")
     ap.add_argument("--dagger", default=None, metavar="DIR", help="also write expert-labelled IDM samples here")
     ap.add_argument("--out", required=True, help="folder for results.json / results.md / results.png")
     a = ap.parse_args(argv)

@@ -272,9 +272,15 @@ class RecipeRun:
         argv = [sys.executable, "-m", "recipes.evaluate", "--checkpoint", str(self.out / "checkpoint"),
                 "--suite", self.cfg.eval_suite, "--episodes", str(self.cfg.eval_episodes),
                 "--seed", str(self.cfg.eval_seed), "--out", str(self.out / "eval")]
-        for t in self.cfg.tasks:  # only what was trained (all six pick tasks by default)
-            argv += ["--task", t]
-        self.wait([self.spawn("eval", argv, threads=2)], bar)
+        tasks = [a for t in self.cfg.tasks for a in ("--task", t)]  # only what was trained (six picks by default)
+        self.wait([self.spawn("eval", argv + tasks, threads=2)], bar)
+        # The IDM's gate beside the served figure (docs/results.md "Gates"): the same seeds, the planner
+        # replaced by true futures from a cloned simulator. A low served figure with a high gate blames
+        # the planner; a low gate blames the IDM.
+        gate = [sys.executable, "-m", "recipes.oracle", "--policy", "oracle-future", "--checkpoint",
+                str(self.out / "checkpoint"), "--suite", self.cfg.eval_suite, "--episodes", str(self.cfg.eval_episodes),
+                "--seed", str(self.cfg.eval_seed), "--out", str(self.out / "eval-oracle-future")]
+        self.wait([self.spawn("eval-oracle-future", gate + tasks, threads=2)], bar)
         from recipes.checkpoints import write_model_card
 
         write_model_card(self.out, state)

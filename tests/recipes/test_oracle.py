@@ -62,7 +62,7 @@ def test_expert_rows_pad_by_holding_the_last_row():
 def test_policies_run_an_episode_and_write_dagger_samples(tmp_path, debug_ckpt, kind):
     model = Policy.from_checkpoint(debug_ckpt)
     writer = SampleWriter(tmp_path / "dagger", "aloha", coae_hash(model.coae))
-    res = oracle.run_episode(kind, "pick-red-cube-left", 1_000_000, model, dagger=writer)
+    res = oracle.run_episode(kind, "pick-red-cube-left", 1_000_000, model, dagger=writer, max_steps=60)
     assert res.error is None and res.calls >= 1
     info = writer.close()
     assert info["samples"] == res.calls and info["shards"] == 1
@@ -115,7 +115,7 @@ def test_train_idm_on_demonstrations_plus_samples(tmp_path, debug_ckpt):
     data = make_dataset(tmp_path / "data", episodes=1, length=90, size=(256, 384))
     model = Policy.from_checkpoint(debug_ckpt)
     writer = SampleWriter(tmp_path / "dagger", "aloha", coae_hash(model.coae))
-    oracle.run_episode("oracle-future", "pick-red-cube-left", 1_000_000, model, dagger=writer)
+    oracle.run_episode("oracle-future", "pick-red-cube-left", 1_000_000, model, dagger=writer, max_steps=60)
     n_extra = writer.close()["samples"]
     cfg = TrainConfig(phase="idm", data=[str(data)], out=str(tmp_path / "run"), init=debug_ckpt, steps=2, batch=2,
                       samples=[str(tmp_path / "dagger")], latent_cache=str(tmp_path / "cache"), progress=False)
@@ -135,7 +135,7 @@ def test_a_gate_writes_the_eval_report(tmp_path, debug_ckpt, kind):
     from robot_client.eval import report
 
     doc = oracle.run_suite(kind, debug_ckpt if kind != "expert" else None, episodes=1,
-                           tasks=("pick-red-cube-left",))
+                           tasks=("pick-red-cube-left",), max_steps=60)
     assert doc["transport"] == "in-process" and doc["policy"] == kind and doc["tasks"][0]["n"] == 1
     paths = report.write(doc, tmp_path / "out")
     md = paths[1].read_text()

@@ -64,6 +64,8 @@ def test_recording_and_evaluation_seeds_are_disjoint(finished):
     assert results["schema"] == "geact-eval/1"
     used = {s for row in results["tasks"] for s in row["seeds"]}
     assert used and max(used) < RECORD_SEED_BASE and not used & recorded
+    gate = json.loads((out / "eval-oracle-future" / "results.json").read_text())  # the IDM's gate, same seeds
+    assert gate["policy"] == "oracle-future" and {s for row in gate["tasks"] for s in row["seeds"]} == used
 
 
 def test_exported_checkpoint_is_half_precision_and_serves(finished):

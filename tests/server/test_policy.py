@@ -171,3 +171,29 @@ def test_a_training_run_folder_loads_its_latest_checkpoint_and_says_so(policy, t
     assert capsys.readouterr().err == ""
     with pytest.raises(CheckpointError, match="no manifest.json.*no latest.json"):
         Policy.from_checkpoint(run / "checkpoints")
+
+
+def test_idm_noise_zero_serves_one_deterministic_chunk(tmp_path):
+    """PolicyConfig.idm_noise scales the IDM sampler's initial noise: 0 gives the same chunk for every
+    noise draw, and the value travels with the checkpoint (a config without it loads as 1.0)."""
+    import dataclasses
+    import json
+
+    p = Policy.from_preset("debug")
+    torch.nn.init.normal_(p.idm.out.proj.weight, std=0.05)  # non-zero velocities
+    cfg = p.cfg.idm
+    cur = torch.randn(1, cfg.views, 1, cfg.tokens_per_frame, cfg.latent_channels)
+    fut = torch.randn(1, cfg.views, cfg.frames - 1, cfg.tokens_per_frame, cfg.latent_channels)
+    st = torch.zeros(1, cfg.action_dim)
+
+    def act(pol, seed):
+        return pol.inverse_dynamics(cur, fut, st, ["aloha"], generator=torch.Generator().manual_seed(seed))[0]
+
+    assert not torch.allclose(act(p, 0), act(p, 1))
+    p.cfg = dataclasses.replace(p.cfg, idm_noise=0.0)
+    torch.testing.assert_close(act(p, 0), act(p, 1))
+    q = Policy.from_checkpoint(p.save(tmp_path / "ck"))
+    assert q.cfg.idm_noise == 0.0
+    d = json.loads((tmp_path / "ck" / "config.json").read_text())
+    d.pop("idm_noise")
+    assert type(p.cfg).from_dict(d).idm_noise == 1.0

@@ -192,6 +192,8 @@ ROUND_TRIP = [
                 workers=2, keep_decoded=3, keep_checkpoints=5, latent_stats_samples=8, progress=False,
                 dcae_transfer="copy"),
     TrainConfig(phase="coae", data=["/d"], out="/o2", init_dcae="/dcae", zero1=True, cooldown=30, steps=100, warmup=5),
+    TrainConfig(phase="idm", data=["/d"], out="/o3", latent_cache="/c", samples=["/s1", "/s2"], samples_share=0.2,
+                warmup=50),
 ]
 
 
@@ -205,7 +207,7 @@ def test_every_field_nested_included_has_a_flag_or_a_reason():
             assert e.meta.get("why"), f"{e.label}: not_cli without a reason"
 
 
-@pytest.mark.parametrize("cfg", ROUND_TRIP, ids=["cotrain", "coae"])
+@pytest.mark.parametrize("cfg", ROUND_TRIP, ids=["cotrain", "coae", "idm"])
 def test_config_to_argv_parses_back(parsed, cfg):
     argv = to_argv(cfg)
     assert parse_argv(TrainConfig, argv) == cfg
