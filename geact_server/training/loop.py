@@ -231,7 +231,6 @@ class Trainer:
 
     def _with_samples(self, data):
         """Demonstrations followed by the pre-encoded samples (DAgger), one sampler over both."""
-        from geact_server.data.cache import coae_hash
         from geact_server.data.latent_samples import Concat, LatentSamples
 
         if self.cfg.phase != "idm":
@@ -239,7 +238,7 @@ class Trainer:
         if data.cache is None:  # pre-encoded samples batch with latents, not with decoded frames
             raise ValueError("TrainConfig.samples: needs --latent-cache, so demonstrations come as latents too")
         extra = LatentSamples(self.cfg.samples, self.policy.norm, self.policy.cfg.embodiments,
-                              coae_hash(self.policy.coae), seed=self.cfg.seed,
+                              data.cache.key, seed=self.cfg.seed,  # the CoAE's sha256, hashed once
                               action_dim=self.policy.cfg.idm.action_dim)
         share = self.cfg.samples_share
         repeat = max(1, round(share / (1 - share) * len(data) / len(extra)))

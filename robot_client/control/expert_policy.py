@@ -10,11 +10,9 @@ from __future__ import annotations
 import time
 from typing import Callable, Optional
 
-import numpy as np
+from geact_proto import EXECUTE_N, ActionChunk, Observation
 
-from geact_proto import CHUNK_SPAN, DENSE_ACTIONS, EXECUTE_N, SPARSE_ACTION_ROWS, ActionChunk, Observation
-
-from robot_client.control.policy import PolicyGaveUp, ScriptedPolicy
+from robot_client.control.policy import PolicyGaveUp, ScriptedPolicy, trajectory_chunk
 from robot_client.experts.plan import PlanError
 from robot_client.experts.replan import replan_pick
 from robot_client.sim.env import SimEnv
@@ -47,9 +45,4 @@ class ExpertPolicy:
             traj = replan_pick(self.env, goal, self.state)
         except PlanError as e:
             raise PolicyGaveUp(f"expert has no plan: {e}") from None
-        rows = np.arange(CHUNK_SPAN)  # the dense rows, then the sparse ones KEYFRAME_STRIDE apart (eq. 6)
-        ahead = traj[np.minimum(rows, len(traj) - 1)]
-        ms = (time.perf_counter() - start) * 1e3
-        return ActionChunk(actions=ahead[:DENSE_ACTIONS], sparse_actions=ahead[list(SPARSE_ACTION_ROWS)],
-                           execute_n=self.execute_n, timing_ms={"plan": ms, "total": ms}, model=MODEL,
-                           robot_id=obs.robot_id)
+        return trajectory_chunk(traj, 0, self.execute_n, start, MODEL, obs.robot_id)

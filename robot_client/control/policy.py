@@ -41,6 +41,17 @@ class ControlPolicy(Protocol):
     def act(self, obs: Observation) -> ActionChunk: ...
 
 
+def trajectory_chunk(traj: np.ndarray, i: int, execute_n: int, start: float, model: str,
+                     robot_id: str) -> ActionChunk:
+    """An expert's chunk from its dense trajectory, row i due now: 52 dense rows, then the sparse ones
+    KEYFRAME_STRIDE apart (eq. 6), holding the last row past the end; `start` times the planning."""
+    rows = np.arange(i, i + CHUNK_SPAN)
+    ahead = traj[np.minimum(rows, len(traj) - 1)]
+    ms = (time.perf_counter() - start) * 1e3
+    return ActionChunk(actions=ahead[:DENSE_ACTIONS], sparse_actions=ahead[list(SPARSE_ACTION_ROWS)],
+                       execute_n=execute_n, timing_ms={"plan": ms, "total": ms}, model=model, robot_id=robot_id)
+
+
 class ScriptedPolicy:
     """The family's expert behind the policy interface.
 
@@ -71,12 +82,7 @@ class ScriptedPolicy:
         if not self.expert.done and i + self.execute_n >= len(self.traj):
             self._plan()
             i = 0
-        rows = np.arange(i, i + CHUNK_SPAN)  # the dense rows, then the sparse ones KEYFRAME_STRIDE apart (eq. 6)
-        ahead = self.traj[np.minimum(rows, len(self.traj) - 1)]
-        ms = (time.perf_counter() - start) * 1e3
-        return ActionChunk(actions=ahead[:DENSE_ACTIONS], sparse_actions=ahead[list(SPARSE_ACTION_ROWS)],
-                           execute_n=self.execute_n, timing_ms={"plan": ms, "total": ms}, model="scripted-expert",
-                           robot_id=obs.robot_id)
+        return trajectory_chunk(self.traj, i, self.execute_n, start, "scripted-expert", obs.robot_id)
 
     def _plan(self) -> None:
         from robot_client.experts.plan import PlanError
