@@ -8,6 +8,7 @@ from typing import Optional
 
 import typer
 
+from robot_client.control.policy_choice import DEFAULT_SERVER, choose_policy, policy_label
 from robot_client.seeds import RECORD_SEED_BASE
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
@@ -25,8 +26,9 @@ def _ood(text: Optional[str]):
 def _emit(summary: dict, as_json: bool) -> None:
     from robot_client.control.metrics import format_summary
     if as_json:
-        keys = ("task", "episodes", "success_rate", "follow_score", "per_episode", "mean_steps", "latency_ms")
-        print(json.dumps({k: summary[k] for k in keys}))
+        keys = ("policy", "task", "episodes", "success_rate", "follow_score", "per_episode", "mean_steps",
+                "latency_ms")
+        print(json.dumps({k: summary[k] for k in keys if k in summary}))
     else:
         print(format_summary(summary))
 
@@ -48,9 +50,12 @@ def tasks(tag: Optional[str] = typer.Option(None, help="only tasks with this tag
 
 @app.command()
 def simulate(task: str = typer.Option(..., "--task", help="a name from `robot_client tasks`"),
-             policy: str = typer.Option("scripted", help="scripted | expert (re-plans every chunk from the sim "
-                                        "state; pick family, the others run scripted) | remote"),
-             server: str = typer.Option("http://127.0.0.1:8000", help="gateway URL for --policy remote"),
+             policy: Optional[str] = typer.Option(None, help="remote (default: the model behind --server, --zenoh "
+                                                  "or --openpi) | expert (re-plans every chunk from the sim state; "
+                                                  "pick family, the others run scripted) | scripted; the experts "
+                                                  "run in-process and refuse a server address"),
+             server: Optional[str] = typer.Option(None, help="gateway URL (HTTP POST /act) [default: "
+                                                  "http://127.0.0.1:8000]"),
              zenoh: Optional[str] = typer.Option(None, help="Zenoh endpoint of the gateway (instead of HTTP)"),
              openpi: Optional[str] = typer.Option(None, help="HOST:PORT of an openpi websocket (the gateway's "
                                                   "--openpi-port): drive the robot through openpi-client's "
@@ -77,9 +82,9 @@ def simulate(task: str = typer.Option(..., "--task", help="a name from `robot_cl
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     try:
         get_task(task)
-        if openpi is not None and policy == "scripted":
-            policy = "remote"
-        cfg = RunConfig(task=task, policy=policy, server=server, zenoh=zenoh, openpi=openpi, episodes=episodes,
+        policy = choose_policy(policy, server, zenoh, openpi)
+        cfg = RunConfig(task=task, policy=policy, server=server or DEFAULT_SERVER, zenoh=zenoh, openpi=openpi,
+                        episodes=episodes,
                         seed=seed, video=video,
                         loop=LoopConfig(async_mode=async_mode, execute_n=execute_n), ood=_ood(ood),
                         timeout_s=timeout, token=token, render=not headless, return_future=future,
@@ -100,8 +105,9 @@ def simulate(task: str = typer.Option(..., "--task", help="a name from `robot_cl
 
 @app.command()
 def stress(scenario: str = typer.Option(..., help="target-switch | arm-switch | semantic-conflict"),
-           policy: str = typer.Option("scripted", help="scripted | remote"),
-           server: str = typer.Option("http://127.0.0.1:8000"),
+           policy: Optional[str] = typer.Option(None, help="remote (default: the model behind --server or "
+                                                "--zenoh) | scripted (in-process, refuses a server address)"),
+           server: Optional[str] = typer.Option(None, help="gateway URL [default: http://127.0.0.1:8000]"),
            zenoh: Optional[str] = typer.Option(None, help="Zenoh endpoint of the gateway (instead of HTTP)"),
            trials: int = typer.Option(3, min=1), seed: int = typer.Option(0),
            as_json: bool = typer.Option(False, "--json"),
@@ -116,12 +122,16 @@ def stress(scenario: str = typer.Option(..., help="target-switch | arm-switch | 
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     if scenario not in SCENARIOS:
         raise typer.BadParameter(f"expected one of {list(SCENARIOS)}", param_hint="--scenario")
-    if policy not in ("scripted", "remote"):
-        raise typer.BadParameter("expected scripted|remote", param_hint="--policy")
+    if policy not in (None, "scripted", "remote"):
+        raise typer.BadParameter(f"expected scripted|remote, got {policy!r}", param_hint="--policy")
+    try:
+        policy = choose_policy(policy, server, zenoh)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="--policy") from None
     client = None
     if policy == "remote":
         from robot_client.control.run import policy_client
-        client = policy_client(server, zenoh, timeout, token, "sim")
+        client = policy_client(server or DEFAULT_SERVER, zenoh, timeout, token, "sim")
     try:
         summary = run_stress(scenario, trials, seed, policy=policy, client=client,
                              loop_cfg=LoopConfig(async_mode=async_mode), ood=_ood(ood))
@@ -133,6 +143,7 @@ def stress(scenario: str = typer.Option(..., help="target-switch | arm-switch | 
             for sw in e["extra"].get("switches", []):
                 print(f"  seed {e['seed']}: switch at step {sw['step']} {sw['from_obj']} -> {sw['to_obj']}: "
                       f"redirected after {sw['redirect_s']} s, {sw['abandoned_contacts']} abandoned-target contacts")
+    summary = {"policy": policy_label(policy, server, zenoh, None), **summary}
     _emit(summary, as_json)
 
 

@@ -7,6 +7,11 @@ launcher stops them itself, the gateway first: it refuses new requests with 503 
 ones in flight while the workers still serve them; then the workers. Each gets SIGTERM, a grace
 period from that signal, then SIGKILL.
 
+Nothing starts on a port that is taken (services/ports.py), "ready" is printed only when /readyz
+answers with this launch's instance id, and a child that dies (while starting or later) stops the
+whole stack with a non-zero exit and that child's last log lines, unless --keep-going leaves worker
+replacement to an outside supervisor (the soak harness).
+
 Each child's command line is a GatewaySettings / WorkerSettings built from ServeSettings
 (`gateway_settings`, `worker_settings`) and written as flags by geact_server.dataclass_cli.to_argv:
 the flags `geact gateway` / `geact worker` generate from those same classes parse it back.
@@ -22,6 +27,8 @@ import subprocess
 import sys
 import threading
 import time
+import uuid
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -33,6 +40,7 @@ from geact_server.dataclass_cli import option, to_argv
 from services.batching import BatchSettings
 from services.gateway.settings import GatewaySettings, StageTimeouts
 from services.pdeathsig import with_pdeathsig
+from services.ports import check_free, endpoint_port
 from services.worker import RUNTIME_HELP, WorkerSettings
 
 
@@ -90,17 +98,19 @@ class ServeSettings:
                                         min=0, max=65535)
     worker_metrics_port: Optional[int] = option(None, "workers serve Prometheus metrics on this port and the next "
                                                 "ones, one each (printed); off unless given", min=1, max=65535)
+    keep_going: bool = option(False, "keep serving when a worker dies (an outside supervisor replaces it, as the "
+                              "soak harness does); without it any child's exit stops the stack with exit status 1")
 
     def __post_init__(self) -> None:
         if (self.preset is None) == (self.checkpoint is None):
             raise ValueError("serve: give exactly one of --preset or --checkpoint")
 
 
-def gateway_settings(s: ServeSettings) -> GatewaySettings:
+def gateway_settings(s: ServeSettings, instance_id: Optional[str] = None) -> GatewaySettings:
     """The gateway `geact serve` starts: listening on --zenoh-listen, serving HTTP (and openpi) as asked."""
     return GatewaySettings(zenoh=ZenohSettings(listen=split_endpoints(s.zenoh_listen)),
                            timeouts=StageTimeouts.uniform(s.stage_timeout_s),
-                           model_name=f"geact-{s.preset}" if s.preset else "geact",
+                           model_name=f"geact-{s.preset}" if s.preset else "geact", instance_id=instance_id,
                            http_host=s.http_host, http_port=s.http_port, openpi_port=s.openpi_port)
 
 
@@ -120,9 +130,12 @@ class Stack:
         # name -> the command without the shim: the state file's `args`, what the soak harness re-runs
         # for a replacement (the shim's line names the launcher as the parent to die with).
         self.commands: dict[str, list[str]] = {}
+        self.instance = uuid.uuid4().hex[:12]  # the gateway's /readyz says it: our gateway, not another server
+        self.tails: dict[str, deque] = {}  # child name -> its last output lines (printed when it dies)
         # Every child's settings, built (and so checked) before any child starts; each child's command
         # line is its settings written as flags (dataclass_cli.to_argv), parsed back by services/cli.py.
-        self.plan: list[tuple[str, GatewaySettings | WorkerSettings]] = [("gateway", gateway_settings(s))]
+        self.plan: list[tuple[str, GatewaySettings | WorkerSettings]] = [
+            ("gateway", gateway_settings(s, self.instance))]
         for kind, n in s.replicas.items():
             for i in range(n):
                 port = None
@@ -131,13 +144,48 @@ class Stack:
                     self.metrics_urls[f"{kind}-{i}"] = f"http://127.0.0.1:{port}/metrics"
                 self.plan.append((f"{kind}-{i}", worker_settings(s, kind, port)))
 
+    def ports(self) -> list[tuple[str, str, int]]:
+        """(flag, host, port) of every port this stack's children will listen on."""
+        s, out = self.s, [("--http-port", self.s.http_host, self.s.http_port)]
+        if s.openpi_port:
+            out.append(("--openpi-port", s.http_host, s.openpi_port))
+        for ep in split_endpoints(s.zenoh_listen):
+            if (hp := endpoint_port(ep)) is not None:
+                out.append(("--zenoh-listen", *hp))
+        out += [("--worker-metrics-port", w.metrics_host, w.metrics_port)
+                for _, w in self.plan if isinstance(w, WorkerSettings) and w.metrics_port]
+        return out
+
+    def command(self, args: list[str]) -> list[str]:
+        """A child's command line: `geact gateway|worker` with its flags (tests substitute stand-ins)."""
+        return [sys.executable, "-m", "services.cli", *args]
+
     def _spawn(self, name: str, args: list[str]) -> None:
-        cmd = [sys.executable, "-m", "services.cli", *args]
+        cmd = self.command(args)
         # An exec shim, not preexec_fn: nothing of Python runs in the child between fork and exec.
-        proc = subprocess.Popen(with_pdeathsig(cmd))
+        # Its output goes through us (unchanged) so the last lines can be shown when it dies.
+        proc = subprocess.Popen(with_pdeathsig(cmd), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         self.commands[name] = cmd
         self.children.append((name, proc))
+        self.tails[name] = tail = deque(maxlen=TAIL_LINES)
+        threading.Thread(target=_forward, args=(proc.stdout, tail), name=f"out-{name}", daemon=True).start()
         print(f"geact serve: started {name} (pid {proc.pid})", flush=True)
+
+    def report_exit(self, name: str, p: subprocess.Popen) -> None:
+        """A child is gone: its exit status and its last lines (what it said before dying)."""
+        time.sleep(0.2)  # let the forwarding thread drain what the child wrote last
+        lines = list(self.tails.get(name, ()))
+        print(f"geact serve: {name} (pid {p.pid}) exited with {p.returncode}; its last {len(lines)} lines:",
+              flush=True)
+        for line in lines:
+            print(f"  | {line}", flush=True)
+
+    def dead_child(self) -> Optional[tuple[str, subprocess.Popen]]:
+        for name, p in self.children:
+            if p.poll() is not None and not getattr(p, "_reported", False):
+                p._reported = True  # type: ignore[attr-defined]
+                return name, p
+        return None
 
     def start(self) -> None:
         for name, settings in self.plan:
@@ -164,16 +212,26 @@ class Stack:
 
         deadline = time.monotonic() + self.s.ready_timeout_s
         while time.monotonic() < deadline and not stop.is_set():
-            for name, p in self.children:
-                if p.poll() is not None:
-                    print(f"geact serve: {name} exited with {p.returncode} before the stack was ready", flush=True)
-                    return False
+            if (dead := self.dead_child()) is not None:
+                print(f"geact serve: {dead[0]} died before the stack was ready", flush=True)
+                self.report_exit(*dead)
+                return False
             try:
-                if httpx.get(f"{self.url}/readyz", timeout=1.0).status_code == 200:
+                r = httpx.get(f"{self.url}/readyz", timeout=1.0)
+                theirs = r.json().get("instance") if r.headers.get("content-type", "").startswith("application/json") \
+                    else None
+                if theirs != self.instance:  # checked before start: someone took the port since
+                    print(f"geact serve: {self.url}/readyz is answered by another server (instance {theirs!r}, ours "
+                          f"{self.instance!r})", flush=True)
+                    return False
+                if r.status_code == 200:
                     return True
-            except httpx.HTTPError:
+            except (httpx.HTTPError, ValueError):
                 pass
             stop.wait(0.25)
+        if not stop.is_set():
+            print(f"geact serve: /readyz did not answer 200 within --ready-timeout {self.s.ready_timeout_s} s",
+                  flush=True)
         return False
 
     def stop(self) -> None:
@@ -197,11 +255,28 @@ class Stack:
                 p.wait(5)
 
 
+TAIL_LINES = 20
+
+
+def _forward(stream, tail: deque) -> None:
+    """Copy a child's output to ours line by line, keeping the last TAIL_LINES."""
+    for raw in iter(stream.readline, b""):
+        line = raw.decode(errors="replace").rstrip("\n")
+        tail.append(line)
+        print(line, flush=True)
+    stream.close()
+
+
 def run_stack(s: ServeSettings) -> int:
     try:
         stack = Stack(s)
     except ValueError as e:  # a child's settings (e.g. a metrics port past 65535): before any child starts
         print(f"geact serve: {e}", flush=True)
+        return 2
+    taken = check_free(stack.ports())
+    if taken:
+        for line in taken:
+            print(f"geact serve: {line}", flush=True)
         return 2
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -222,10 +297,11 @@ def run_stack(s: ServeSettings) -> int:
         print(f"geact serve: actions are published on {ACTION_KEY_TEMPLATE}, observations accepted on "
               f"{OBSERVATION_KEY_TEMPLATE} (Zenoh {s.zenoh_listen})", flush=True)
         while not stop.wait(0.5):
-            for name, p in stack.children:
-                if p.poll() is not None and not getattr(p, "_reported", False):
-                    p._reported = True  # type: ignore[attr-defined]
-                    print(f"geact serve: {name} exited with {p.returncode}", flush=True)
+            if (dead := stack.dead_child()) is not None:
+                stack.report_exit(*dead)
+                if dead[0] == "gateway" or not s.keep_going:
+                    print("geact serve: stopping the rest of the stack", flush=True)
+                    return 1
         return 0
     finally:
         stack.stop()

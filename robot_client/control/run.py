@@ -9,10 +9,10 @@ from robot_client.control.expert_policy import ExpertPolicy
 from robot_client.control.loop import LoopConfig, SimLoop
 from robot_client.control.metrics import EpisodeResult, summarize
 from robot_client.control.policy import RemotePolicy, ScriptedPolicy
+from robot_client.control.policy_choice import DEFAULT_SERVER, POLICIES, policy_label
 from robot_client.sim.env import VIEWS, SimEnv
 from robot_client.tasks import OOD, get_task
 
-POLICIES = ("scripted", "expert", "remote")
 # The in-process experts read the sim, not pixels: they need no server and no rendering.
 LOCAL_POLICIES = {"scripted": ScriptedPolicy, "expert": ExpertPolicy}
 
@@ -20,8 +20,8 @@ LOCAL_POLICIES = {"scripted": ScriptedPolicy, "expert": ExpertPolicy}
 @dataclass(frozen=True)
 class RunConfig:
     task: str
-    policy: str = "scripted"  # scripted | expert (re-plans every chunk) | remote
-    server: str = "http://127.0.0.1:8000"
+    policy: str = "remote"  # remote (the model behind server / zenoh / openpi) | scripted | expert
+    server: str = DEFAULT_SERVER
     zenoh: Optional[str] = None  # a Zenoh endpoint (e.g. tcp/127.0.0.1:7447): talk Zenoh, not HTTP
     openpi: Optional[str] = None  # HOST:PORT of an openpi websocket: talk through openpi-client
     episodes: int = 1
@@ -106,4 +106,4 @@ def run(cfg: RunConfig) -> dict:
             video.close()
         if client is not None:
             client.close()
-    return summarize(cfg.task, results)
+    return {"policy": policy_label(cfg.policy, cfg.server, cfg.zenoh, cfg.openpi), **summarize(cfg.task, results)}

@@ -73,8 +73,8 @@ async def futures(request: Request, chunk_id: str, store: FuturesDep, executor: 
 
 
 @router.get("/healthz", summary="The gateway process is up (no dependency checks)")
-async def healthz() -> dict:
-    return {"status": "ok"}
+async def healthz(settings: SettingsDep) -> dict:
+    return {"status": "ok", "instance": settings.instance_id}
 
 
 def _count_workers(replicas: ReplicasDep, metrics: MetricsDep) -> dict[str, list[str]]:
@@ -86,14 +86,14 @@ def _count_workers(replicas: ReplicasDep, metrics: MetricsDep) -> dict[str, list
 
 
 @router.get("/readyz", summary="200 only when every stage has a live worker")
-async def readyz(replicas: ReplicasDep, metrics: MetricsDep) -> Response:
+async def readyz(replicas: ReplicasDep, metrics: MetricsDep, settings: SettingsDep) -> Response:
     snap = _count_workers(replicas, metrics)
     missing = replicas.missing()
     if missing:
         err = StageUnavailable(f"no live worker for stage(s) {missing}", stage=missing[0])
-        body = dict(error_body(err), ready=False, missing=missing, workers=snap)
+        body = dict(error_body(err), ready=False, missing=missing, workers=snap, instance=settings.instance_id)
         return JSONResponse(body, status_code=503)
-    return JSONResponse({"ready": True, "missing": [], "workers": snap})
+    return JSONResponse({"ready": True, "missing": [], "workers": snap, "instance": settings.instance_id})
 
 
 @router.get("/metadata", dependencies=[Depends(authorized)], summary="geact_proto.Metadata")

@@ -76,6 +76,9 @@ class GatewaySettings:
     body_timeout_s: float = option(30.0, "seconds a client may take to send its body (408 after; stops slow-loris "
                                    "uploads)", flag="--body-timeout", min=0.1, max=3600)
     model_name: Optional[str] = option(None, "model name until a worker reports one")  # shown in /metadata
+    # /healthz and /readyz say it: `geact serve` sets a fresh one per launch, so it never takes another
+    # server that answers its port for its own gateway (services/launcher.py).
+    instance_id: Optional[str] = option(None, "an id /healthz and /readyz report (geact serve sets one per launch)")
     publish_actions: bool = not_cli(True, why="for an app built in-process (create_app); a served gateway always "
                                     "puts each chunk on the robot's action key")
     serve_observations: bool = not_cli(True, why="for an app built in-process (create_app); a served gateway always "

@@ -191,7 +191,8 @@ class Stack:
         serve = ServeSettings(preset=s.preset, checkpoint=s.checkpoint, http_port=self.http_port,
                               zenoh_listen=self.endpoint, stage_timeout_s=s.stage_timeout_s,
                               ready_timeout_s=s.ready_timeout_s, torch_threads=s.torch_threads,
-                              state_file=str(self.state_file), replicas=parse_replicas(s.replicas or ""))
+                              state_file=str(self.state_file), replicas=parse_replicas(s.replicas or ""),
+                              keep_going=True)  # the chaos thread kills workers and replaces them itself
         cmd = [sys.executable, "-m", "services.cli", "serve", *to_argv(serve)]
         out = self._log("launcher")
         p = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)

@@ -15,7 +15,7 @@ from robot_client.tasks import get_task, task_names
 
 @pytest.mark.parametrize("name", task_names())
 def test_expert_succeeds(name):
-    s = run(RunConfig(name, episodes=2, seed=100, render=False))
+    s = run(RunConfig(name, policy="scripted", episodes=2, seed=100, render=False))
     assert s["success_rate"] == 1.0, s["per_episode"]
     assert s["follow_score"] == 1.0, s["per_episode"]
 
@@ -23,7 +23,7 @@ def test_expert_succeeds(name):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", task_names())
 def test_expert_sweep_20_seeds(name):
-    s = run(RunConfig(name, episodes=20, seed=0, render=False))
+    s = run(RunConfig(name, policy="scripted", episodes=20, seed=0, render=False))
     assert s["success_rate"] >= 0.95, [(e["seed"], e["success"]) for e in s["per_episode"]]
 
 
@@ -39,5 +39,6 @@ def test_expert_is_multimodal():
 
 
 def test_async_loop_with_scripted_policy():
-    s = run(RunConfig("pick-blue-cube-right", episodes=1, seed=7, render=False, loop=LoopConfig(async_mode=True)))
+    s = run(RunConfig("pick-blue-cube-right", policy="scripted", episodes=1, seed=7, render=False,
+                      loop=LoopConfig(async_mode=True)))
     assert s["success_rate"] == 1.0

@@ -127,7 +127,7 @@ def test_no_worker_is_503_naming_a_stage_at_once(client):
 def test_readyz_names_missing_stages_and_misc_endpoints(client):
     r = client.get("/readyz")
     assert r.status_code == 503 and set(r.json()["missing"]) == {"grounding", "encode", "plan", "idm", "decode"}
-    assert client.get("/healthz").json() == {"status": "ok"}
+    assert client.get("/healthz").json() == {"status": "ok", "instance": None}
     meta = client.get("/metadata").json()
     assert meta["protocol"] == "geact.v1" and meta["embodiments"]["aloha"]["dof"] == 14
     assert meta["action_key"] == "geact/v1/robots/{robot_id}/actions"

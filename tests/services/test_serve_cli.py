@@ -38,7 +38,7 @@ def test_todays_serve_flags_stay():
     opts = {o for p in cmd.params for o in p.opts}
     for flag in ("--preset --checkpoint --http-host --http-port --zenoh-listen --replicas --torch-threads --runtime "
                  "--max-batch --max-wait-ms --stage-timeout --ready-timeout --state-file --openpi-port "
-                 "--worker-metrics-port --grace").split():  # today's spellings, and --grace (grace_s) new
+                 "--worker-metrics-port --grace --keep-going").split():  # today's spellings, and --grace (grace_s) new
         assert flag in opts, flag
 
 
@@ -123,8 +123,8 @@ def test_todays_worker_and_gateway_flags_stay():
     assert defaults("gateway") == {
         "--zenoh-listen": DEFAULT_ENDPOINT, "--connect": "", "--mode": "peer", "--http-host": "127.0.0.1",
         "--http-port": 8000, "--stage-timeout": 10.0, "--max-body-mb": 32.0, "--body-timeout": 30.0,
-        "--model-name": None, "--log-level": "info", "--openpi-port": None, "--console-robots": 8,
-        "--drain-timeout": 2.0}
+        "--model-name": None, "--instance-id": None, "--log-level": "info", "--openpi-port": None,
+        "--console-robots": 8, "--drain-timeout": 2.0}
 
 
 @pytest.fixture
@@ -242,7 +242,7 @@ def test_gateway_bad_values_name_the_flag(gateway_cli, argv, says):
 SERVE = [ServeSettings(preset="debug", http_host="0.0.0.0", http_port=8123, zenoh_listen="tcp/127.0.0.1:7555",
                        replicas=parse_replicas("svp=2,idm=3"), torch_threads=2, runtime="eager",
                        batch=BatchSettings(4, 2.5), stage_timeout_s=7.0, ready_timeout_s=60.0, grace_s=2.0,
-                       state_file="/s.json", openpi_port=8001, worker_metrics_port=9300),
+                       state_file="/s.json", openpi_port=8001, worker_metrics_port=9300, keep_going=True),
          ServeSettings(checkpoint="/ckpt")]
 WORKER = [WorkerSettings(kind="svp", zenoh=ZenohSettings(mode="client", listen=("tcp/127.0.0.1:7001",),
                                                          connect=("tcp/a:7447", "tcp/b:7447")),
@@ -252,8 +252,8 @@ WORKER = [WorkerSettings(kind="svp", zenoh=ZenohSettings(mode="client", listen=(
           WorkerSettings(kind="idm", checkpoint="/ckpt", zenoh=ZenohSettings())]
 GATEWAY = [GatewaySettings(zenoh=ZenohSettings(mode="client", listen=(), connect=("tcp/router:7447",)),
                            timeouts=StageTimeouts.uniform(40.0), max_body_bytes=5_000_000, body_timeout_s=12.5,
-                           model_name="geact-x", console_robots=2, http_host="0.0.0.0", http_port=8001,
-                           openpi_port=0, drain_timeout_s=0.5, log_level="warning")]
+                           model_name="geact-x", instance_id="abc123", console_robots=2, http_host="0.0.0.0",
+                           http_port=8001, openpi_port=0, drain_timeout_s=0.5, log_level="warning")]
 
 
 @pytest.mark.parametrize("settings", [*SERVE, *WORKER, *GATEWAY], ids=lambda s: type(s).__name__)
@@ -289,28 +289,29 @@ def test_to_argv_refuses_what_no_flag_says():
         to_argv(WorkerSettings(kind="idm", preset="debug", zenoh=ZenohSettings(shm_pool_bytes=1 << 21)))
 
 
-def _spawned(s: ServeSettings) -> dict[str, list[str]]:
+def _spawned(s: ServeSettings) -> tuple[Stack, dict[str, list[str]]]:
     stack, calls = Stack(s), {}
     stack._spawn = lambda name, args: calls.__setitem__(name, args)
     stack.start()
-    return calls
+    return stack, calls
 
 
 def test_the_launcher_writes_each_childs_settings_as_its_flags():
     """What the children parse is what the hand-written flag lists gave them."""
     s = SERVE[0]
-    calls = _spawned(s)
+    stack, calls = _spawned(s)
     assert list(calls) == ["gateway", "grounding-0", "svp-0", "svp-1", "idm-0", "idm-1", "idm-2"]
     assert calls["gateway"][0] == "gateway" and parse_argv(GatewaySettings, calls["gateway"][1:]) == GatewaySettings(
         zenoh=ZenohSettings(listen=("tcp/127.0.0.1:7555",)), timeouts=StageTimeouts.uniform(7.0),
-        model_name="geact-debug", http_host="0.0.0.0", http_port=8123, openpi_port=8001)
+        model_name="geact-debug", instance_id=stack.instance, http_host="0.0.0.0", http_port=8123, openpi_port=8001)
     for port, name in enumerate(list(calls)[1:], start=9300):
         assert calls[name][:2] == ["worker", name.rsplit("-", 1)[0]]
         assert parse_argv(WorkerSettings, calls[name][1:]) == WorkerSettings(
             kind=name.rsplit("-", 1)[0], zenoh=ZenohSettings(connect=("tcp/127.0.0.1:7555",)), preset="debug",
             batch=BatchSettings(4, 2.5), torch_threads=2, runtime="eager", metrics_port=port)
-    calls = _spawned(ServeSettings(checkpoint="/ckpt"))
-    assert parse_argv(GatewaySettings, calls["gateway"][1:]) == GatewaySettings(model_name="geact")
+    stack, calls = _spawned(ServeSettings(checkpoint="/ckpt"))
+    assert parse_argv(GatewaySettings, calls["gateway"][1:]) == GatewaySettings(model_name="geact",
+                                                                                instance_id=stack.instance)
     assert parse_argv(WorkerSettings, calls["idm-0"][1:]) == WorkerSettings(kind="idm", checkpoint="/ckpt")
     assert "--torch-threads" in calls["idm-0"]  # always: GEACT_TORCH_THREADS in the launcher's env must not win
 
