@@ -5,8 +5,12 @@
 #   docker compose up --build                 # CPU-only boxes: drop the `deploy` blocks
 #   docker compose --profile sim up           # also start the MuJoCo sim client
 #
-# Set GEACT_PRESET (debug|small|paper) or mount a checkpoint at /ckpt and set
-# GEACT_SOURCE="--checkpoint /ckpt". Set GEACT_API_TOKEN to require a bearer token.
+# By default the workers serve the shipped checkpoint (./checkpoints/sim, mounted at /ckpt). Serve
+# your own with GEACT_CHECKPOINT_DIR=/path/to/checkpoint, or random weights of a preset with
+# GEACT_SOURCE="--preset small". GPU boxes keep the `deploy` blocks and set GEACT_DEVICE=cuda:0;
+# CPU-only boxes drop them. Set GEACT_API_TOKEN to require a bearer token. The sim profile runs one
+# episode of GEACT_TASK through the gateway and writes out/compose-sim.mp4.
+# tests/test_compose.py parses every command here with the real CLIs.
 
 x-geact: &geact
   build: .
@@ -15,7 +19,7 @@ x-geact: &geact
   environment:
     GEACT_TORCH_THREADS: "${GEACT_TORCH_THREADS:-4}"
   volumes:
-    - ${GEACT_CHECKPOINT_DIR:-./checkpoints}:/ckpt:ro
+    - ${GEACT_CHECKPOINT_DIR:-./checkpoints/sim}:/ckpt:ro
   depends_on:
     router:
       condition: service_healthy
@@ -37,7 +41,7 @@ services:
     <<: *geact
     command: >
       python -m services.cli gateway --mode peer --zenoh-listen "" --connect tcp/router:7447
-      --http-host 0.0.0.0 --http-port 8000 --stage-timeout 10 --model-name geact-${GEACT_PRESET:-small}
+      --http-host 0.0.0.0 --http-port 8000 --stage-timeout 10
     environment:
       GEACT_API_TOKEN: "${GEACT_API_TOKEN:-}"
     ports:
@@ -51,13 +55,13 @@ services:
   grounding:
     <<: *geact
     command: >
-      python -m services.cli worker grounding --connect tcp/router:7447 ${GEACT_SOURCE:---preset ${GEACT_PRESET:-small}}
+      python -m services.cli worker grounding --connect tcp/router:7447 ${GEACT_SOURCE:---checkpoint /ckpt}
 
   svp:
     <<: *geact
     command: >
-      python -m services.cli worker svp --connect tcp/router:7447 --device cuda:0
-      ${GEACT_SOURCE:---preset ${GEACT_PRESET:-small}}
+      python -m services.cli worker svp --connect tcp/router:7447 --device ${GEACT_DEVICE:-cuda:0}
+      ${GEACT_SOURCE:---checkpoint /ckpt}
     deploy:
       replicas: 1
       resources:
@@ -70,8 +74,8 @@ services:
   idm:
     <<: *geact
     command: >
-      python -m services.cli worker idm --connect tcp/router:7447 --device cuda:0
-      ${GEACT_SOURCE:---preset ${GEACT_PRESET:-small}}
+      python -m services.cli worker idm --connect tcp/router:7447 --device ${GEACT_DEVICE:-cuda:0}
+      ${GEACT_SOURCE:---checkpoint /ckpt}
     deploy:
       replicas: 1
       resources:
@@ -87,9 +91,12 @@ services:
     restart: "no"
     environment:
       MUJOCO_GL: egl
-      GEACT_URL: http://gateway:8000
       GEACT_API_TOKEN: "${GEACT_API_TOKEN:-}"
-    command: ["python", "-m", "robot_client", "--url", "http://gateway:8000"]
+    volumes:
+      - ./out:/out
+    command: >
+      python -m robot_client simulate --task ${GEACT_TASK:-pick-red-cube-left} --policy remote
+      --server http://gateway:8000 --episodes 1 --seed 424242 --video /out/compose-sim.mp4
     depends_on:
       gateway:
         condition: service_healthy
