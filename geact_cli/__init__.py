@@ -26,6 +26,33 @@ from services.cli import register as register_services
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="GE-Act 2.0: world-action model serving and training stack.")
 
+
+def version_text() -> str:
+    """The package versions and the wire protocol (docs/serving.md, "Compatibility"; CHANGELOG.md)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    from geact_proto import PROTOCOL_VERSION
+
+    def v(dist: str) -> str:
+        try:
+            return version(dist)
+        except PackageNotFoundError:
+            return "not installed"
+
+    return f"geact {v('geact')} (geact-proto {v('geact-proto')}, wire protocol {PROTOCOL_VERSION})"
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(version_text())
+        raise typer.Exit()
+
+
+@app.callback()
+def main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                      help="print the versions and the wire protocol, then exit")) -> None:
+    """GE-Act 2.0: world-action model serving and training stack."""
+
 register_server(app)
 register_train(app)
 register_recipe(app)

@@ -52,3 +52,15 @@ def test_demo_json():
     assert r.exit_code == 0, r.output
     d = json.loads(r.output.strip().splitlines()[-1])
     assert len(d["actions"]) == 52 and len(d["actions"][0]) == 14 and "total" in d["timing_ms"]
+
+
+def test_version_names_the_packages_and_the_wire_protocol():
+    from typer.testing import CliRunner
+
+    from geact_proto import PROTOCOL_VERSION
+
+    from geact_cli import app
+
+    r = CliRunner().invoke(app, ["--version"])
+    assert r.exit_code == 0 and r.output.startswith("geact ") and f"wire protocol {PROTOCOL_VERSION}" in r.output
+    assert "not installed" not in r.output, r.output
