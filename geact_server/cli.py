@@ -141,7 +141,8 @@ def demo(preset: str = typer.Option("small", help=PRESET_HELP, callback=_preset)
     if checkpoint is not None:
         policy, source = Policy.from_checkpoint(checkpoint), f"checkpoint {checkpoint}"
     else:
-        policy = Policy.from_preset(preset, seed=seed, vlm_path=str(vlm_path) if vlm_path else None)
+        policy = Policy.from_preset(preset, seed=seed, vlm_path=str(vlm_path) if vlm_path else None,
+                                    live_heads=True)  # as `geact serve --preset` serves it
         source = f"preset '{preset}' with RANDOM weights"
     obs = synthetic_observation()
     policy.infer(obs, seed=seed)  # warm-up

@@ -48,6 +48,11 @@ def _component(comp: str, cfg: PolicyConfig) -> nn.Module:
 
 
 COMPONENTS = ("coae", "vlm", "svp", "idm")
+# Scale of the output layers `Policy.from_preset(live_heads=True)` draws: the std the models give
+# their learned embeddings, small enough that an untrained chunk stays near its noise (the IDM's
+# velocity ~0.1) and large enough that every input moves the debug chunk by 4e-3 (state, future) to
+# 3e-2 (instruction), far above float32 rounding (tests/server/test_live_heads.py).
+LIVE_HEAD_STD = 0.02
 STAGE_COMPONENTS = {"grounding": ("vlm",), "encode": ("coae",), "plan": ("svp",), "idm": ("idm",),
                     "decode": ("coae",)}
 
@@ -126,17 +131,28 @@ class Policy(nn.Module):
 
     @classmethod
     def from_preset(cls, name: str, seed: int = 0, components: Collection[str] = COMPONENTS,
-                    vlm_path: Optional[str] = None) -> "Policy":
-        """Random weights of a named preset; the same (name, seed) always gives the same weights,
-        whichever components are built (each draws from its own seeded stream). The frozen VLM
-        is the preset's offline one, or the local model directory `vlm_path`."""
+                    vlm_path: Optional[str] = None, live_heads: bool = False) -> "Policy":
+        """Random weights of a named preset; the same (name, seed, live_heads) always gives the same
+        weights, whichever components are built (each draws from its own seeded stream). The frozen
+        VLM is the preset's offline one, or the local model directory `vlm_path`.
+
+        `live_heads`: the paper's init starts the SVP's and the IDM's output layers at zero
+        (`zero_init_parameters`), so an untrained policy serves its sampling noise whatever it is
+        shown, and a wrong input reaching a stage goes unnoticed. Serving or inferring an untrained
+        preset (workers, `geact demo`, tests) draws them N(0, LIVE_HEAD_STD) instead, from the same
+        stream; training keeps the zeros (False)."""
         cfg = get_preset(name, vlm_path=vlm_path)
         policy = cls(cfg, components=())
         for i, comp in enumerate(COMPONENTS):
             if comp in components:
                 with torch.random.fork_rng(devices=[]):
                     torch.manual_seed(seed * 1000 + i)
-                    setattr(policy, comp, _component(comp, cfg))
+                    module = _component(comp, cfg)
+                    if live_heads and hasattr(module, "zero_init_parameters"):
+                        with torch.no_grad():
+                            for p in module.zero_init_parameters():
+                                p.normal_(0.0, LIVE_HEAD_STD)
+                    setattr(policy, comp, module)
         policy.components = tuple(c for c in COMPONENTS if c in components)
         policy.eval()
         return policy

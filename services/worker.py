@@ -118,7 +118,9 @@ def load_policy(settings: WorkerSettings):
     if settings.checkpoint is not None:
         policy = Policy.from_checkpoint(settings.checkpoint, components=comps)
     else:
-        policy = Policy.from_preset(settings.preset, seed=settings.seed, components=comps)
+        # live heads: an untrained model served with zero output layers answers every request with
+        # its noise, whatever it is sent (Policy.from_preset says why)
+        policy = Policy.from_preset(settings.preset, seed=settings.seed, components=comps, live_heads=True)
     policy = policy.to(settings.device).set_runtime(settings.runtime)
     if policy.runtime.compile:
         # Compile now, before the liveliness token: inside a request it would outlast the stage timeout.
@@ -327,8 +329,12 @@ class Worker:
                                       "compute_ms": compute_ms, "queue_ms": queue_ms})
 
     def health(self) -> dict[str, Any]:
+        # execute_n and dt: the loaded model's schedule, which the gateway puts in every chunk and
+        # in /metadata (services/gateway/served_model.py); it has no numbers of its own
+        schedule = self.policy.cfg.schedule
         return {"worker_id": self.worker_id, "kind": self.settings.kind, "stages": [s.value for s in self.handlers],
-                "model": self.policy.model_name, "pid": os.getpid(), "uptime_s": time.time() - self._started,
+                "model": self.policy.model_name, "execute_n": schedule.execute_n, "dt": schedule.dt,
+                "pid": os.getpid(), "uptime_s": time.time() - self._started,
                 "served": self.served, "errors": self.errors, "queued": self.queued,
                 "stopping": self._stopped.is_set()}
 

@@ -67,16 +67,20 @@ class IDM(nn.Module):
         nn.init.normal_(self.ada[1].weight, std=0.02)
         for blk in self.blocks:
             nn.init.normal_(blk.table, std=d**-0.5)
-        # Output head: shift/scale table N(0, 1/D), projection zero (DiT's and PixArt's final layer),
-        # so the velocity starts at exactly 0.
+        # Output head: shift/scale table N(0, 1/D) (DiT's and PixArt's final layer).
         nn.init.normal_(self.out.table, std=d**-0.5)
-        nn.init.zeros_(self.out.proj.weight)
-        nn.init.zeros_(self.out.proj.bias)
-        # Context encoder output zero: the IDM starts as the one without it, so an IDM trained
-        # without the encoder can be extended (recipes.checkpoints.extend_idm) and train on.
-        if self.cfg.context_blocks:
-            nn.init.zeros_(self.ctx_out.weight)
-            nn.init.zeros_(self.ctx_out.bias)
+        for p in self.zero_init_parameters():
+            nn.init.zeros_(p)
+
+    def zero_init_parameters(self) -> list[nn.Parameter]:
+        """The parameters `initialize_weights` starts at exactly zero: the output head's projection
+        (the velocity starts at exactly 0) and the context encoder's output (the IDM starts as the
+        one without it, so an IDM trained without the encoder can be extended,
+        recipes.checkpoints.extend_idm, and train on). Until trained, the chunk is therefore the
+        sampler's noise, whatever the latents and the state; `Policy.from_preset(live_heads=True)`
+        draws these for a model served untrained."""
+        layers = (self.out.proj, self.ctx_out) if self.cfg.context_blocks else (self.out.proj,)
+        return [p for layer in layers for p in layer.parameters()]
 
     def visual_context(self, current: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
         """current [B, V, 1, N, C], future [B, V, 6, N, C] -> what the cross-attention reads,

@@ -91,17 +91,20 @@ class SVP(nn.Module):
         nn.init.normal_(self.ada[1].weight, std=0.02)
         for blk in (*self.trunk, *self.u_blocks, *self.v_blocks):
             nn.init.normal_(blk.table, std=d**-0.5)
-        # Time embedders' last layer zero: at step 0 u does not depend on (r, t), so the JVP
-        # correction (t - r) du/dt starts at exactly 0 (App. B.3).
-        for emb in (self.t_embed, self.r_embed):
-            nn.init.zeros_(emb.mlp[2].weight)
-            nn.init.zeros_(emb.mlp[2].bias)
-        # Output heads: shift/scale table N(0, 1/D), projection zero (DiT's and PixArt's final layer),
-        # so u and v start at exactly 0.
+        # Output heads: shift/scale table N(0, 1/D) (DiT's and PixArt's final layer).
         for head in (self.u_out, self.v_out):
             nn.init.normal_(head.table, std=d**-0.5)
-            nn.init.zeros_(head.proj.weight)
-            nn.init.zeros_(head.proj.bias)
+        for p in self.zero_init_parameters():
+            nn.init.zeros_(p)
+
+    def zero_init_parameters(self) -> list[nn.Parameter]:
+        """The parameters `initialize_weights` starts at exactly zero: the time embedders' last
+        layers (at step 0 u does not depend on (r, t), so the JVP correction (t - r) du/dt starts at
+        exactly 0, App. B.3) and both heads' output projections (u and v start at exactly 0). Until
+        trained, the one-step plan is therefore its input noise, whatever the frames and the
+        instruction; `Policy.from_preset(live_heads=True)` draws these for a model served untrained."""
+        layers = (self.t_embed.mlp[2], self.r_embed.mlp[2], self.u_out.proj, self.v_out.proj)
+        return [p for layer in layers for p in layer.parameters()]
 
     def rebuild_buffers(self) -> None:
         """Recompute the fixed (non-persistent) position table, e.g. after loading on the meta device."""

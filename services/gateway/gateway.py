@@ -12,9 +12,15 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Optional
 
-import msgpack
-
-from geact_proto import ActionChunk, PredictedFrames, action_key, futures_key
+from geact_proto import (
+    ACTION_KEY_TEMPLATE,
+    OBSERVATION_KEY_TEMPLATE,
+    ActionChunk,
+    Metadata,
+    PredictedFrames,
+    action_key,
+    futures_key,
+)
 
 from services.gateway.admission import Admission
 from services.gateway.console import ConsoleStore
@@ -24,8 +30,8 @@ from services.gateway.observations import ObservationServer
 from services.gateway.orchestrator import Orchestrator
 from services.gateway.replicas import ReplicaTracker
 from services.gateway.request import ActRequest
+from services.gateway.served_model import ServedModel, ask_served_model
 from services.gateway.settings import GatewaySettings
-from services.zrpc import HEALTH_SELECTOR
 
 log = logging.getLogger("geact.gateway")
 
@@ -56,19 +62,21 @@ class Gateway:
         self.executor.shutdown(wait=False, cancel_futures=True)
         self.console_pool.shutdown(wait=False, cancel_futures=True)
 
-    async def model_name(self) -> str:
-        """The model the workers run (from a health reply), else the configured name."""
+    async def served_model(self) -> Optional[ServedModel]:
+        """The model the workers run, from a health reply (asked again until one answers)."""
         if self.orchestrator.model is None:
-            def ask() -> Optional[str]:
-                for reply in self.session.get(HEALTH_SELECTOR, timeout=0.5):
-                    if reply.ok is not None:
-                        try:
-                            return str(msgpack.unpackb(reply.ok.payload.to_bytes())["model"])
-                        except Exception:
-                            continue
-                return None
-            self.orchestrator.model = await asyncio.get_running_loop().run_in_executor(self.executor, ask)
-        return self.orchestrator.model or self.settings.model_name or "unknown"
+            self.orchestrator.model = await asyncio.get_running_loop().run_in_executor(
+                self.executor, ask_served_model, self.session)
+        return self.orchestrator.model
+
+    async def metadata(self) -> Metadata:
+        """GET /metadata and openpi's metadata frame: the chunk cadence is the served model's, and
+        the protocol's defaults only until a worker has reported one."""
+        served = await self.served_model()
+        keys = dict(action_key=ACTION_KEY_TEMPLATE, observation_key=OBSERVATION_KEY_TEMPLATE)
+        if served is None:
+            return Metadata.default(model=self.settings.model_name or "unknown", **keys)
+        return Metadata.default(model=served.name, execute_n=served.execute_n, dt=served.dt, **keys)
 
     async def act(self, req: ActRequest, *, publish: bool, parse_ms: Optional[float] = None) -> ActionChunk:
         """`parse_ms`: what decoding the body cost the caller (HTTP, openpi), for the console.
@@ -76,7 +84,7 @@ class Gateway:
         (`_follow`: GET /futures/{chunk_id} and the robot's futures key)."""
         t0 = time.perf_counter()
         with self.admission.admit():  # 503 at once while the gateway shuts down
-            await self.model_name()
+            await self.served_model()
             chunk, decode = await self.admission.guard(self.orchestrator.act(req.observation, req.return_future))
         if decode is not None:
             self._follow(chunk, decode, t0)

@@ -32,10 +32,8 @@ from http import HTTPStatus
 from typing import Any, Optional
 
 from geact_proto import (
-    ACTION_KEY_TEMPLATE,
     EMBODIMENT_REGISTRY,
     IMAGE_SIZE,
-    OBSERVATION_KEY_TEMPLATE,
     Metadata,
     ProtocolError,
     Unauthenticated,
@@ -81,9 +79,9 @@ def error_text(err: BaseException) -> str:
     return f"{env.code.value}{where}: {env.message}\n" + json.dumps({"error": env.model_dump(mode="json")})
 
 
-def metadata_doc(model: str, default_embodiment: str) -> dict[str, Any]:
-    doc = Metadata.default(model=model, action_key=ACTION_KEY_TEMPLATE,
-                           observation_key=OBSERVATION_KEY_TEMPLATE).to_wire()
+def metadata_doc(metadata: Metadata, default_embodiment: str) -> dict[str, Any]:
+    """GET /metadata's document (the served model's), plus the openpi section."""
+    doc = metadata.to_wire()
     doc["openpi"] = {
         "embodiment": default_embodiment,
         "cameras": {name: openpi_obs.cameras(e) for name, e in EMBODIMENT_REGISTRY.items()},
@@ -144,7 +142,7 @@ class OpenpiServer:
         gw = self.gw
         loop = asyncio.get_running_loop()
         try:
-            await ws.send(openpi_obs.pack(metadata_doc(await gw.model_name(), self.settings.embodiment)))
+            await ws.send(openpi_obs.pack(metadata_doc(await gw.metadata(), self.settings.embodiment)))
             prev_total_ms: Optional[float] = None
             async for message in ws:
                 t0 = time.perf_counter()

@@ -41,6 +41,7 @@ from geact_proto import (
 
 from services.gateway.metrics import Metrics
 from services.gateway.replicas import ReplicaTracker
+from services.gateway.served_model import ServedModel
 from services.gateway.settings import StageTimeouts
 from services.zrpc import query, replica_key
 
@@ -57,7 +58,8 @@ class Orchestrator:
         self.timeouts = timeouts
         self.metrics = metrics
         self.executor = executor
-        self.model: Optional[str] = None  # learnt from the IDM worker's replies
+        # what the workers serve: name and chunk cadence (Gateway.served_model, their health replies)
+        self.model: Optional[ServedModel] = None
 
     async def call(self, stage: Stage, req: Any, result_type: type, timing: dict[str, float]) -> Any:
         loop = asyncio.get_running_loop()
@@ -130,10 +132,18 @@ class Orchestrator:
             if decode is not None:
                 decode.cancel()  # no chunk, so nobody can ask for its frames
             raise
+        served = self.model
+        if served is None:
+            # The protocol's default cadence is not this model's: a robot would execute the wrong
+            # number of actions at the wrong rate. Rare (health answers in ms); the client retries.
+            if decode is not None:
+                decode.cancel()
+            raise StageUnavailable("no worker has reported the model it serves (its health reply), so this chunk's "
+                                   "execute_n and dt are unknown", stage=Stage.IDM.value)
         timing["total"] = (time.perf_counter() - t0) * 1e3
         chunk = ActionChunk(actions=actions.actions, sparse_actions=actions.sparse_actions,
-                            chunk_id=uuid.uuid4().hex, timing_ms=timing, model=self.model or "geact",
-                            robot_id=obs.robot_id)
+                            execute_n=served.execute_n, dt=served.dt, chunk_id=uuid.uuid4().hex, timing_ms=timing,
+                            model=served.name, robot_id=obs.robot_id)
         return chunk, decode
 
     async def _decode(self, future: np.ndarray, views: tuple[str, ...]) -> tuple[dict[str, list[np.ndarray]], dict]:

@@ -12,7 +12,7 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from geact_proto import ACTION_KEY_TEMPLATE, OBSERVATION_KEY_TEMPLATE, Metadata, StageUnavailable, ValidationFailure
+from geact_proto import StageUnavailable, ValidationFailure
 from geact_proto.schemas._arrays import describe
 
 from services.gateway.body import read_body
@@ -98,9 +98,7 @@ async def readyz(replicas: ReplicasDep, metrics: MetricsDep, settings: SettingsD
 
 @router.get("/metadata", dependencies=[Depends(authorized)], summary="geact_proto.Metadata")
 async def metadata(gw: GatewayDep) -> dict:
-    model = await gw.model_name()
-    return Metadata.default(model=model, action_key=ACTION_KEY_TEMPLATE,
-                            observation_key=OBSERVATION_KEY_TEMPLATE).to_wire()
+    return (await gw.metadata()).to_wire()
 
 
 @router.get("/metrics", dependencies=[Depends(authorized)], summary="Prometheus metrics")

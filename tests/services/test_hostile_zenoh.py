@@ -254,10 +254,11 @@ def test_real_model_edge_cases_are_refused_by_name(debug_policy):
 
     for shape in ((0, N, C), (V, 0, N, C), (200, N, C), (V, 7, N, C)):
         refused(Stage.DECODE, DecodeRequest(latents=Z(shape, np.float32)), "latents")
-    # A finite but huge future overflows the real IDM: an error for that request, naming its input.
+    # A finite but huge future overflows the real IDM (its cross-attention reads the future's
+    # latents): an error for that request, naming that input, where a sane one gets its actions.
     req = IdmRequest(**dict(VALID_STAGE[Stage.IDM], future=np.full((V, 6, N, C), 3e38, np.float32)))
     h[Stage.IDM].check(req)
-    (out,) = h[Stage.IDM].run([req])
-    if not isinstance(out, IdmResult):  # the model may also saturate to finite values: both are fine
-        assert_names_field(out)
-        assert out.field in ("future", "latents", "state")
+    out, sane = h[Stage.IDM].run([req, IdmRequest(**VALID_STAGE[Stage.IDM])])
+    assert isinstance(sane, IdmResult) and not isinstance(out, IdmResult), out
+    assert_names_field(out)
+    assert out.field == "future" and "3e+38" in out.envelope.received, out

@@ -10,7 +10,6 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 import zenoh
-from fastapi.testclient import TestClient
 
 from geact_proto import (
     ActionChunk,
@@ -26,50 +25,16 @@ from geact_proto import (
 from geact_proto.zconfig import ZenohSettings, open_session
 
 from services.batching import BatchSettings
-from services.gateway import GatewaySettings, StageTimeouts, create_app
-from services.launcher import free_port
 from services.worker import Worker, WorkerSettings
 from tests.fixtures.bodies import frame, json_body, msgpack_doc
-from tests.fixtures.network import endpoint, wait_for
-
-
-class Stack:
-    """Gateway + one worker per kind (each on its own session, like separate processes)."""
-
-    def __init__(self, policy):
-        self.ep = endpoint(free_port())
-        self.policy = policy
-        self.sessions, self.workers = [], []
-        self.gateway = GatewaySettings(zenoh=ZenohSettings(listen=(self.ep,)), timeouts=StageTimeouts.uniform(5.0))
-
-    def add_worker(self, kind: str, wid: str) -> Worker:
-        cm = open_session(ZenohSettings(connect=(self.ep,)))
-        session = cm.__enter__()
-        w = Worker(WorkerSettings(kind=kind, preset="debug", worker_id=wid, batch=BatchSettings(8, 5.0)),
-                   policy=self.policy).start(session)
-        self.sessions.append(cm)
-        self.workers.append(w)
-        return w
-
-    def close(self):
-        for w in self.workers:
-            w.stop()
-        for cm in self.sessions:
-            cm.__exit__(None, None, None)
+from tests.fixtures.network import wait_for
+from tests.fixtures.stack import inprocess_stack
 
 
 @pytest.fixture(scope="module")
 def stack(debug_policy):
-    s = Stack(debug_policy)
-    try:
-        with TestClient(create_app(s.gateway), raise_server_exceptions=False) as client:
-            for kind in ("grounding", "svp", "idm"):
-                s.add_worker(kind, f"{kind}-a")
-            wait_for(lambda: client.get("/readyz").status_code == 200, 10, "readyz")
-            s.client = client
-            yield s
-    finally:
-        s.close()
+    with inprocess_stack(debug_policy) as s:
+        yield s
 
 
 def test_act_json_and_msgpack(stack):
@@ -143,19 +108,35 @@ def test_worker_side_validation_reaches_client(stack):
     assert err["field"] == "instruction" and err["stage"] == "grounding" and "tokens" in err["expected"], err
 
 
+def _idm_batches(client) -> tuple[float, float]:
+    """geact_batch_size{stage="idm"}'s (count, sum): the gateway observes, per IDM reply, the size of
+    the batch the worker computed it in (the reply's attachment)."""
+    lines = client.get("/metrics").text.splitlines()
+
+    def value(name: str) -> float:
+        return next(float(x.split()[-1]) for x in lines if x.startswith(f'{name}{{stage="idm"}}'))
+
+    return value("geact_batch_size_count"), value("geact_batch_size_sum")
+
+
 def test_concurrent_robots_get_their_own_chunks_batched(stack):
     c = stack.client
-    with ThreadPoolExecutor(4) as ex:
-        rs = list(ex.map(lambda i: c.post("/act", json=json_body(robot_id=f"robot{i}")), range(4)))
+    c.post("/act", json=json_body())  # so that the idm histogram exists before the count
+    idm = stack.worker("idm-a")
+    # Hold a lone IDM request up to 1 s so that the four meet whatever their upstream hops took (the
+    # stack's 5 ms would leave it to chance); max_batch 4 releases them as soon as all four are in.
+    idm.batcher.settings = BatchSettings(4, 1000.0)
+    before = _idm_batches(c)
+    try:
+        with ThreadPoolExecutor(4) as ex:
+            rs = list(ex.map(lambda i: c.post("/act", json=json_body(robot_id=f"robot{i}")), range(4)))
+    finally:
+        idm.batcher.settings = stack.batch
     assert [r.status_code for r in rs] == [200] * 4
-    assert sorted(r.json()["robot_id"] for r in rs) == [f"robot{i}" for i in range(4)]
+    assert [r.json()["robot_id"] for r in rs] == [f"robot{i}" for i in range(4)]  # each its own reply
     assert len({r.json()["chunk_id"] for r in rs}) == 4
-    metrics = c.get("/metrics").text
-    counts = [float(line.split()[-1]) for line in metrics.splitlines()
-              if line.startswith('geact_batch_size_count{stage="idm"}')]
-    sums = [float(line.split()[-1]) for line in metrics.splitlines()
-            if line.startswith('geact_batch_size_sum{stage="idm"}')]
-    assert counts and sums and sums[0] > counts[0] - 0.5  # sizes recorded (>1 when requests overlapped)
+    replies, sizes = (a - b for a, b in zip(_idm_batches(c), before))
+    assert (replies, sizes) == (4, 16), f"4 IDM replies from batches of mean size {sizes / replies:g}, not one of 4"
 
 
 def test_action_topic_and_zenoh_native_observation(stack):
@@ -186,7 +167,7 @@ def test_replicas_failover_and_recovery(stack):
     c = stack.client
     extra = stack.add_worker("idm", "idm-b")
     wait_for(lambda: len(c.get("/readyz").json()["workers"]["idm"]) == 2, 5, "second idm replica")
-    stack.workers[2].stop()  # idm-a leaves: idm-b serves
+    stack.worker("idm-a").stop()  # idm-a leaves: idm-b serves
     assert c.post("/act", json=json_body()).status_code == 200
     extra.stop()  # no idm at all: 503 naming idm, at once
     t0 = time.monotonic()

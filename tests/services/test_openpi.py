@@ -3,7 +3,7 @@ the PyPI package openpi-client itself: metadata on connect, `infer` on an ALOHA 
 224x224 images), ActionChunkBroker on top, field-naming errors on a connection that survives them,
 token auth, the CLI wiring, and the simulated robot through `robot_client`'s openpi adapter.
 
-The stack is the in-process one of test_inprocess.py (debug preset, worker threads on a loopback
+The stack is the in-process one of tests/fixtures/stack.py (debug preset, worker threads on a loopback
 Zenoh endpoint, the gateway app under TestClient, whose event loop also runs the websocket server
 on a free port), plus one real `geact gateway --openpi-port` process (no workers: it only has to
 start, answer with metadata and report a missing stage as a text frame).
@@ -30,16 +30,16 @@ from websockets.exceptions import InvalidStatus  # noqa: E402
 from websockets.sync.client import connect  # noqa: E402
 
 from geact_proto import ActionChunk, Observation  # noqa: E402
-from geact_proto.zconfig import ZenohSettings, open_session  # noqa: E402
+from geact_proto.zconfig import ZenohSettings  # noqa: E402
 
 from services.batching import BatchSettings  # noqa: E402
 from services.gateway import GatewaySettings, StageTimeouts, create_app  # noqa: E402
 from services.gateway.openpi import OpenpiSettings  # noqa: E402
 from services.gateway.openpi_obs import resize_with_pad, to_view_image  # noqa: E402
 from services.launcher import free_port  # noqa: E402
-from services.worker import Worker, WorkerSettings  # noqa: E402
 from tests.fixtures.bodies import frame  # noqa: E402
 from tests.fixtures.network import endpoint, popen, wait_for  # noqa: E402
+from tests.fixtures.stack import inprocess_stack  # noqa: E402
 
 # openpi-client 0.1.2 itself calls websockets' connect() outside a context manager.
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
@@ -66,26 +66,11 @@ def envelope(err: BaseException) -> dict:
 
 @pytest.fixture(scope="module")
 def stack(debug_policy):
-    policy = debug_policy
-    ep = endpoint(free_port())
-    settings = GatewaySettings(zenoh=ZenohSettings(listen=(ep,)), timeouts=StageTimeouts.uniform(20.0))
-    sessions, workers = [], []
-    try:
-        with TestClient(create_app(settings, openpi=OpenpiSettings(port=0)), raise_server_exceptions=False) as client:
-            for kind in ("grounding", "svp", "idm"):
-                cm = open_session(ZenohSettings(connect=(ep,)))
-                workers.append(Worker(WorkerSettings(kind=kind, preset="debug", worker_id=f"{kind}-o",
-                                                     batch=BatchSettings(8, 1.0)), policy=policy)
-                               .start(cm.__enter__()))
-                sessions.append(cm)
-            wait_for(lambda: client.get("/readyz").status_code == 200, 20, "readyz")
-            client.openpi_port = client.app.state.openpi.port
-            yield client
-    finally:
-        for w in workers:
-            w.stop()
-        for cm in sessions:
-            cm.__exit__(None, None, None)
+    with inprocess_stack(debug_policy, suffix="o", batch=BatchSettings(8, 1.0), stage_timeout=20.0,
+                         openpi=OpenpiSettings(port=0)) as s:
+        client = s.client
+        client.openpi_port = client.app.state.openpi.port
+        yield client
 
 
 @pytest.fixture(scope="module")

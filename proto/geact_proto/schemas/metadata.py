@@ -39,11 +39,13 @@ class Metadata(WireModel):
 
     @classmethod
     def default(cls, *, model: str, action_key: str = ACTION_KEY_TEMPLATE,
-                observation_key: str = OBSERVATION_KEY_TEMPLATE) -> "Metadata":
-        """Metadata built from the constants and the embodiment registry."""
+                observation_key: str = OBSERVATION_KEY_TEMPLATE, execute_n: int = EXECUTE_N,
+                dt: float = DT) -> "Metadata":
+        """Metadata built from the constants and the embodiment registry; `execute_n` and `dt` are
+        the served model's (its schedule may differ from the paper's 30 at 30 Hz)."""
         return cls(
             protocol=PROTOCOL_VERSION,
             embodiments={name: EmbodimentInfo(dof=e.dof, views=e.views) for name, e in EMBODIMENT_REGISTRY.items()},
             image_size=IMAGE_SIZE,
-            chunk=ChunkInfo(dense=DENSE_ACTIONS, sparse=SPARSE_ACTIONS, execute_n=EXECUTE_N, dt=DT),
+            chunk=ChunkInfo(dense=DENSE_ACTIONS, sparse=SPARSE_ACTIONS, execute_n=execute_n, dt=dt),
             action_key=action_key, observation_key=observation_key, model=model, futures_key=FUTURES_KEY_TEMPLATE)

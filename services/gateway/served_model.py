@@ -1,0 +1,52 @@
+"""The model the workers serve, as their health replies say (services/worker.py:Worker.health): its
+name and its chunk cadence, `execute_n` and `dt`, which come from the loaded checkpoint's
+ScheduleConfig (the numbers `Policy.infer` puts in an in-process chunk). The gateway keeps no copy
+of its own: every chunk and /metadata carry what the workers report, so a model trained to execute
+20 actions at 15 Hz is served as one."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import msgpack
+
+from services.zrpc import HEALTH_SELECTOR
+
+
+@dataclass(frozen=True)
+class ServedModel:
+    name: str
+    execute_n: int
+    dt: float
+
+    @classmethod
+    def from_health(cls, doc: Any) -> "ServedModel":
+        """A worker's health document -> ServedModel; ValueError when it lacks a well-formed field."""
+        if not isinstance(doc, dict):
+            raise ValueError(f"health reply: expected a map, got {type(doc).__name__}")
+        name, n, dt = doc.get("model"), doc.get("execute_n"), doc.get("dt")
+        if not isinstance(name, str) or isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"health reply: expected a model name and execute_n >= 1, got {name!r}, {n!r}")
+        if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"health reply: expected dt > 0 seconds, got {dt!r}")
+        return cls(name, n, float(dt))
+
+
+def ask_served_model(session: Any, timeout_s: float = 0.5) -> Optional[ServedModel]:
+    """Blocking: the first IDM worker's report (the chunk is its output), else any worker's (one
+    deployment loads one checkpoint everywhere), else None when no worker answers in time."""
+    other: Optional[ServedModel] = None
+    for reply in session.get(HEALTH_SELECTOR, timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        try:
+            doc = msgpack.unpackb(reply.ok.payload.to_bytes())
+            served = ServedModel.from_health(doc)
+        except Exception:  # a foreign or older replier under our prefix: not a report to trust
+            continue
+        if "idm" in doc.get("stages", ()):
+            return served
+        other = other or served
+    return other
