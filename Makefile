@@ -8,13 +8,33 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint setup sysdeps bench models checkpoint clean lerobot-check lerobot-setup lerobot-fixture
+.PHONY: demo test test-slow lint setup sysdeps bench models checkpoint clean lerobot-check lerobot-setup \
+        lerobot-fixture
 
 demo: setup
 	$(BIN)/python -m scripts.demo
 
+# -rsx: every skip and expected failure says why in the summary.
 test: lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -rsx
+
+# What `make test` skips, CI runs next (.ci/run): the tests marked slow (the 20-seed expert sweep, compiled
+# vs eager, the SVP's DDP check, the shipped checkpoint's served success rate, reported as an expected
+# failure with the rate while it is under the target: tests/server/test_shipped.py), then lerobot's live
+# interop check in .venv-lerobot, built here first (lerobot-setup below). Measured on 2 cores shared with
+# training jobs: ~13 min of slow tests, ~15 min to build .venv-lerobot (~6 GB from PyPI) the first time,
+# ~1.5 min of live lerobot tests.
+# A machine without Python >= 3.12, or where the download fails, says so and skips the live check
+# (its reason printed); once .venv-lerobot is built, a failing live check fails the target.
+test-slow: setup
+	$(BIN)/python -m pytest -q -rsx -m slow --durations=10
+	@if [ -z "$(LEROBOT_PYTHON)" ]; then \
+	  echo "SKIPPED lerobot live interop tests: no Python >= 3.12 here (lerobot $(LEROBOT_VERSION) needs it)"; \
+	elif $(MAKE) lerobot-setup; then \
+	  GEACT_REQUIRE_LEROBOT=1 $(BIN)/python -m pytest -q -rsx -m lerobot tests/interop; \
+	else \
+	  echo "SKIPPED lerobot live interop tests: building $(LEROBOT_VENV) failed (its output is above)"; \
+	fi
 
 # Imports sorted and lines <= 120 (ruff), and which package may import which (import-linter's
 # contracts; docs/architecture.md draws them).

@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -112,6 +114,31 @@ def shipped_checkpoint(root: Path = SHIPPED_DIR) -> Path | None:
         return root / SHIPPED_NAME
     found = sorted(root.glob("*/manifest.json"), key=lambda p: p.stat().st_mtime, reverse=True)
     return found[0].parent if found else None
+
+
+def replace_text(path: Path, text: str) -> None:
+    """Write a small file whole or not at all: a kill mid-write leaves the old file, since a rename
+    within one folder is atomic on POSIX (no fsync: this guards against kills, not power cuts)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_latest(run: str | Path, step: int, checkpoint: Path) -> None:
+    """Point `<run>/latest.json` at `checkpoint`, a folder inside `run` (what latest_checkpoint reads)."""
+    run = Path(run)
+    replace_text(run / LATEST, json.dumps({"step": step, "path": str(Path(checkpoint).relative_to(run))}))
+
+
+def publish_directory(staged: Path, final: Path) -> None:
+    """Move the fully written folder `staged` to `final` by renames, so `final` is either absent, the
+    old folder or the new one, never half-written; an old `final` is moved aside, then deleted."""
+    old = final.with_name(f".{final.name}.old")
+    shutil.rmtree(old, ignore_errors=True)
+    if final.exists():
+        os.replace(final, old)
+    os.replace(staged, final)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def latest_checkpoint(run: str | Path) -> Path | None:

@@ -23,7 +23,7 @@ from typing import Optional
 import torch
 import torch.distributed as dist
 
-from geact_server.checkpoint import latest_checkpoint
+from geact_server.checkpoint import latest_checkpoint, publish_directory, write_latest
 from geact_server.data import LatentCache, ResumableSampler, TrainingData, collate, compute_norm_stats, open_sources
 from geact_server.data.samples import PHASES, SampleConfig
 from geact_server.dataclass_cli import option
@@ -368,14 +368,25 @@ class Trainer:
         optim = self._optim_states()
         if self.rank != 0:
             return None
-        d = self.out / "checkpoints" / f"step-{self.step:07d}"
-        self.policy.save(d)
-        gens = self.phase.generators() if hasattr(self.phase, "generators") else {}
-        save_train_state(d, self.step, {"next_batch": self.step, **{k: v for k, v in self.sampler.state_dict().items()
-                                                                     if k != "next_batch"}},
-                         optim, gens, self.phase.modules(), _jsonable(asdict(self.cfg)))
-        (self.out / "latest.json").write_text(json.dumps({"step": self.step, "path": str(d.relative_to(self.out))}))
-        old = sorted((self.out / "checkpoints").glob("step-*"))[:-self.cfg.keep_checkpoints]
+        ckpts = self.out / "checkpoints"
+        d = ckpts / f"step-{self.step:07d}"
+        # Written under a hidden name, then renamed: a save that dies midway (disk full, a kill) leaves no
+        # step-* folder that pruning would count as the newest, and latest.json moves only after it.
+        for stale in ckpts.glob(".step-*.partial"):  # left by a save that was killed
+            shutil.rmtree(stale, ignore_errors=True)
+        staged = ckpts / f".{d.name}.partial"
+        try:
+            self.policy.save(staged)
+            gens = self.phase.generators() if hasattr(self.phase, "generators") else {}
+            sampler = {k: v for k, v in self.sampler.state_dict().items() if k != "next_batch"}
+            save_train_state(staged, self.step, {"next_batch": self.step, **sampler}, optim, gens,
+                             self.phase.modules(), _jsonable(asdict(self.cfg)))
+        except BaseException:
+            shutil.rmtree(staged, ignore_errors=True)
+            raise
+        publish_directory(staged, d)
+        write_latest(self.out, self.step, d)
+        old = sorted(ckpts.glob("step-*"))[:-self.cfg.keep_checkpoints]
         for o in old:
             shutil.rmtree(o)
         return d

@@ -5,10 +5,12 @@ save_episode; cameras cam_high, cam_left_wrist, cam_right_wrist; AV1 video; the 
 of meta/tasks.parquet), reads with our reader exactly as lerobot's LeRobotDataset read it
 (expected.npz beside it), and trains svp, idm and cotrain with `geact train`.
 
-With `.venv-lerobot` (`make lerobot-check` sets it up): the two-way check live, each side in its
-own environment. (1) A dataset from `robot_client record` loads with lerobot's LeRobotDataset
-(local root, offline) with equal frames, actions, state, timestamps and task strings. (2) A
-dataset written just now by lerobot's own API reads with our reader and trains with `geact train`.
+With `.venv-lerobot` (tests marked `lerobot`): the two-way check live, each side in its own
+environment. (1) A dataset from `robot_client record` loads with lerobot's LeRobotDataset (local
+root, offline) with equal frames, actions, state, timestamps and task strings. (2) A dataset
+written just now by lerobot's own API reads with our reader and trains with `geact train`.
+`make lerobot-setup` builds the environment; `make test-slow` (CI, after `make test`) builds it
+and runs these with GEACT_REQUIRE_LEROBOT=1, so a broken environment fails instead of skipping.
 """
 
 from __future__ import annotations
@@ -33,15 +35,24 @@ FIXTURE = REPO / "tests" / "fixtures" / "lerobot_aloha"
 OURS = {"cam_high": "top", "cam_left_wrist": "left_wrist", "cam_right_wrist": "right_wrist"}
 
 
+def _missing(why: str) -> None:
+    """Skip saying what is missing, or fail where the environment was promised (make test-slow)."""
+    if os.environ.get("GEACT_REQUIRE_LEROBOT") == "1":
+        pytest.fail(f"GEACT_REQUIRE_LEROBOT=1 but {why}")
+    pytest.skip(why)
+
+
 def lerobot_python() -> Path:
     """The interpreter of .venv-lerobot, or skip saying how to get it."""
     if not LEROBOT_PY.exists():
-        pytest.skip(f"{LEROBOT_PY.parent.parent} is missing: `make lerobot-check` sets it up (lerobot 0.7.1 needs "
-                    f"Python >= 3.12 and its own torch, so it cannot share .venv)")
+        _missing(f"{LEROBOT_PY} is missing: `make lerobot-setup` builds .venv-lerobot (lerobot 0.7.1 from PyPI on "
+                 f"Python >= 3.12 with its own CUDA torch build, run on the CPU: ~6 GB, ~15 min; it cannot share "
+                 f".venv), then `make lerobot-check` runs tests/interop; `make test-slow` does both")
     r = subprocess.run([str(LEROBOT_PY), "-c", "import lerobot; print(lerobot.__version__)"], capture_output=True,
                        text=True, timeout=300)
     if r.returncode != 0:
-        pytest.skip(f"{LEROBOT_PY} cannot import lerobot (run `make lerobot-check`): {r.stderr.strip()[-300:]}")
+        _missing(f"{LEROBOT_PY} cannot import lerobot (remove .venv-lerobot; `make lerobot-setup` rebuilds it): "
+                 f"{r.stderr.strip()[-300:]}")
     return LEROBOT_PY
 
 
@@ -148,6 +159,7 @@ def test_fixture_written_by_lerobot_trains(tmp_path):
 
 # -- live, with the lerobot package in .venv-lerobot -----------------------------------------------
 
+@pytest.mark.lerobot
 def test_recording_loads_in_lerobot(tmp_path):
     lerobot_python()
     from robot_client.cli import app
@@ -163,6 +175,7 @@ def test_recording_loads_in_lerobot(tmp_path):
     assert set(meta["tasks"]) == {ds.segments(0)[0].instruction} and "red cube" in meta["tasks"][0]
 
 
+@pytest.mark.lerobot
 def test_files_rolled_by_our_writer_load_in_lerobot(tmp_path):
     """Data and video files rolled by size over two chunks, as lerobot's own writer rolls them."""
     lerobot_python()
@@ -184,6 +197,7 @@ def test_files_rolled_by_our_writer_load_in_lerobot(tmp_path):
     assert_same_as_lerobot(ds, tmp_path / "lerobot.npz", exact_frames=True)
 
 
+@pytest.mark.lerobot
 def test_dataset_written_by_lerobot_reads_and_trains(tmp_path):
     lerobot_python()
     root = tmp_path / "lerobot_aloha"

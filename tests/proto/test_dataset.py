@@ -103,7 +103,8 @@ def test_tasks_parquet_has_the_task_as_its_pandas_index(written):
     assert pandas_meta["index_columns"] == ["task"]
     assert t.column("task").to_pylist() == ["pick up the red cube", "place it in the bowl"]
     assert t.column("task_index").to_pylist() == [0, 1]
-    pd = pytest.importorskip("pandas")
+    import pandas as pd  # the `test` extra's: lerobot's own reader
+
     df = pd.read_parquet(root / "meta" / "tasks.parquet")
     assert list(df.index) == ["pick up the red cube", "place it in the bowl"] and list(df.task_index) == [0, 1]
 

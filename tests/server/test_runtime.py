@@ -103,6 +103,7 @@ def test_compiled_idm_matches_eager(runtime):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # ~60 s idle, 244 s measured on 2 cores shared with training jobs: past the default 300
 @pytest.mark.skipif(NO_CXX, reason="torch.compile on CPU needs a C++ compiler")
 def test_compiled_policy_matches_eager():
     """Every compiled module (CoAE encoder, SVP, IDM): ~60 s of compiling on 2 cores."""
