@@ -59,12 +59,15 @@ def bench(preset: str = typer.Option("small", help=PRESET_HELP, callback=_preset
           euler_steps: int = typer.Option(50, min=1, help="steps of the multi-step baseline"),
           train: bool = typer.Option(True, help="also time one training step at batch 8"),
           threads: Optional[int] = typer.Option(None, help="torch threads (default: torch's choice)"),
-          runtime: str = typer.Option("eager,idm-kv-cache,default,compiled,compiled-cpp",
+          # The default compiles nothing: a compiled runtime compiles before it is timed, the longest part.
+          runtime: str = typer.Option("eager,default",
                                       help="comma-separated runtimes (geact_server/runtime.py) timed side by "
-                                           "side, each against the first; '' skips"),
+                                           "side, each against the first; '' skips. For the full comparison "
+                                           "add idm-kv-cache, channels-last, compiled and compiled-cpp "
+                                           "(docs/serving.md, \"Latency\"): the compiled ones compile first"),
           as_json: bool = typer.Option(False, "--json")) -> None:
     """In-process latency per stage, one-step vs multi-step SVP, fp32 vs bf16, memory, train steps,
-    and the runtimes (KV cache, grounding cache, channels-last, torch.compile) side by side."""
+    and runtimes side by side (by default eager against default; --runtime for the compiled ones)."""
     from rich.progress import Progress
 
     from geact_server.bench import DTYPES, cpu_has_fast_bf16, run_bench

@@ -11,8 +11,10 @@ import typer
 
 def register(app: typer.Typer) -> None:
     @app.command()
-    def recipe(name: str = typer.Argument("sim", help="recipe name: sim (the shipped checkpoint), quick "
-                                                      "(fits a working session), debug (tests)"),
+    def recipe(name: str = typer.Argument("sim", help="recipe name (recipes/config.py): sim (from nothing, as the "
+                                                      "shipped checkpoint began), continue (more training of "
+                                                      "--init, default checkpoints/sim), quick (fewer "
+                                                      "demonstrations and steps), debug (tests)"),
                out: Path = typer.Option(Path("runs/sim"), help="run folder (data, runs, logs, checkpoint, eval)"),
                resume: bool = typer.Option(False, help="continue: skip finished steps, resume interrupted ones"),
                tasks: Optional[list[str]] = typer.Option(None, "--tasks", help="record/train these tasks instead"),

@@ -41,7 +41,7 @@ from services.batching import BatchSettings
 from services.gateway.settings import GatewaySettings, StageTimeouts
 from services.pdeathsig import with_pdeathsig
 from services.ports import check_free, endpoint_port
-from services.worker import RUNTIME_HELP, WorkerSettings
+from services.worker import AUTOCAST_DTYPES, DTYPE_HELP, RUNTIME_HELP, WorkerSettings
 
 
 def free_port() -> int:
@@ -88,11 +88,16 @@ class ServeSettings:
                                       cli_default="")
     torch_threads: int = option(1, "torch threads per worker process", min=1)
     runtime: str = option("default", f"how workers run the model: {RUNTIME_HELP}")
+    dtype: str = option("fp32", f"workers' {DTYPE_HELP}", choices=tuple(AUTOCAST_DTYPES))
     batch: BatchSettings = field(default_factory=BatchSettings)  # --max-batch, --max-wait-ms: every worker's
     stage_timeout_s: float = option(10.0, "seconds per stage hop before 503", min=0.1, max=600, flag="--stage-timeout")
     ready_timeout_s: float = option(180.0, "seconds to wait for /readyz", flag="--ready-timeout")
     grace_s: float = option(5.0, "on stop: seconds each child has after SIGTERM before SIGKILL", min=0,
                             flag="--grace")
+    # the gateway's own flag, passed on: it drains first, inside its --grace
+    drain_timeout_s: float = option(GatewaySettings.drain_timeout_s, "on stop: seconds the gateway lets the requests "
+                                    "in flight finish (new ones get 503) before answering the rest with 503; keep "
+                                    "it below --grace", flag="--drain-timeout", min=0.0)
     state_file: Optional[str] = option(None, "write the children's pids here (JSON; tests, tooling)")
     openpi_port: Optional[int] = option(None, "also serve openpi clients (websocket) on this port; off unless given",
                                         min=0, max=65535)
@@ -111,14 +116,15 @@ def gateway_settings(s: ServeSettings, instance_id: Optional[str] = None) -> Gat
     return GatewaySettings(zenoh=ZenohSettings(listen=split_endpoints(s.zenoh_listen)),
                            timeouts=StageTimeouts.uniform(s.stage_timeout_s),
                            model_name=f"geact-{s.preset}" if s.preset else "geact", instance_id=instance_id,
-                           http_host=s.http_host, http_port=s.http_port, openpi_port=s.openpi_port)
+                           http_host=s.http_host, http_port=s.http_port, openpi_port=s.openpi_port,
+                           drain_timeout_s=s.drain_timeout_s)
 
 
 def worker_settings(s: ServeSettings, kind: str, metrics_port: Optional[int] = None) -> WorkerSettings:
     """A worker `geact serve` starts: connected to the gateway's endpoint, serving --preset or --checkpoint."""
     return WorkerSettings(kind=kind, zenoh=ZenohSettings(connect=split_endpoints(s.zenoh_listen)), preset=s.preset,
                           checkpoint=s.checkpoint, batch=s.batch,
-                          torch_threads=s.torch_threads, runtime=s.runtime, metrics_port=metrics_port)
+                          torch_threads=s.torch_threads, runtime=s.runtime, dtype=s.dtype, metrics_port=metrics_port)
 
 
 class Stack:

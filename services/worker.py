@@ -56,6 +56,10 @@ SIDE_NICE = 19  # niceness of the thread computing stages off the action path (d
 # geact_server/runtime.py's registry, for the --runtime help of `geact worker` and `geact serve`
 RUNTIME_HELP = ("eager, default (IDM K/V cache, grounding cache), compiled (torch.compile; ~1-2 min to start), "
                 "compiled-cpp (and C++ graph wrappers: the fastest); geact_server/runtime.py")
+# --dtype: Policy.autocast_dtype by name (torch is imported only when a worker loads its model)
+AUTOCAST_DTYPES = {"fp32": None, "bf16": "bfloat16", "fp16": "float16"}
+DTYPE_HELP = ("autocast dtype of the encode, plan, IDM and decode stages (the frozen VLM runs as loaded; "
+              "CPUs without AMX/AVX512-BF16 emulate bf16, far slower: `geact bench --dtype`)")
 
 
 @dataclass(frozen=True)
@@ -77,6 +81,7 @@ class WorkerSettings:
     torch_threads: int = option(1, "torch threads of this worker", min=1, envvar="GEACT_TORCH_THREADS")
     device: str = option("cpu", "torch device, e.g. cuda:0")
     runtime: str = option("default", f"how the model runs: {RUNTIME_HELP}")
+    dtype: str = option("fp32", DTYPE_HELP, choices=tuple(AUTOCAST_DTYPES))
     max_request_bytes: int = not_cli(DEFAULT_MAX_BYTES, why="geact_proto's message cap (DEFAULT_MAX_BYTES, 256 MiB), "
                                      "what the gateway's requests are built to; not a deployment choice")
     drain_timeout_s: float = not_cli(10.0, why="a bound on shutdown (the watchdog exits 5 s after it), not a "
@@ -122,6 +127,9 @@ def load_policy(settings: WorkerSettings):
         # its noise, whatever it is sent (Policy.from_preset says why)
         policy = Policy.from_preset(settings.preset, seed=settings.seed, components=comps, live_heads=True)
     policy = policy.to(settings.device).set_runtime(settings.runtime)
+    # before warm_up: a compiled runtime compiles the graphs of the dtype it will serve
+    cast = AUTOCAST_DTYPES[settings.dtype]
+    policy.autocast_dtype = getattr(torch, cast) if cast else None
     if policy.runtime.compile:
         # Compile now, before the liveliness token: inside a request it would outlast the stage timeout.
         log.info("%s: compiling (runtime %s) ...", settings.kind, settings.runtime)
@@ -329,11 +337,13 @@ class Worker:
                                       "compute_ms": compute_ms, "queue_ms": queue_ms})
 
     def health(self) -> dict[str, Any]:
-        # execute_n and dt: the loaded model's schedule, which the gateway puts in every chunk and
-        # in /metadata (services/gateway/served_model.py); it has no numbers of its own
-        schedule = self.policy.cfg.schedule
+        # execute_n, dt and embodiments: the loaded model's schedule and the robots its config serves,
+        # which the gateway puts in every chunk and in /metadata, and holds every observation to
+        # (services/gateway/served_model.py); it has no numbers of its own
+        cfg = self.policy.cfg
         return {"worker_id": self.worker_id, "kind": self.settings.kind, "stages": [s.value for s in self.handlers],
-                "model": self.policy.model_name, "execute_n": schedule.execute_n, "dt": schedule.dt,
+                "model": self.policy.model_name, "execute_n": cfg.schedule.execute_n, "dt": cfg.schedule.dt,
+                "embodiments": list(cfg.embodiments),
                 "pid": os.getpid(), "uptime_s": time.time() - self._started,
                 "served": self.served, "errors": self.errors, "queued": self.queued,
                 "stopping": self._stopped.is_set()}

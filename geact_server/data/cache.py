@@ -24,6 +24,9 @@ from typing import Callable, Optional, Sequence
 import torch
 from safetensors.torch import load_file, save_file
 
+from geact_proto import IMAGE_SIZE
+from geact_proto.dataset.episode import IMAGE_PREFIX
+
 FORMAT = "geact-latent-cache/1"
 
 
@@ -39,7 +42,20 @@ def coae_hash(coae: torch.nn.Module) -> str:
 
 def source_key(src) -> str:
     info = (src.root / "meta" / "info.json").read_bytes()
-    return hashlib.sha256(str(src.root.resolve()).encode() + info).hexdigest()[:12]
+    key = str(src.root.resolve()).encode() + info
+    if not _model_sized(src):
+        # Frames that are not 256x384 were stretched before the letterbox (geact_proto/images.py):
+        # a new key, so their latents are never read back from a cache built the old way. Sources
+        # of 256x384 frames (the recipe's) keep their key: their latents did not change.
+        key += b"letterbox"
+    return hashlib.sha256(key).hexdigest()[:12]
+
+
+def _model_sized(src) -> bool:
+    """Every camera of the source's dataset is IMAGE_SIZE (its info.json feature shapes)."""
+    features = json.loads((src.root / "meta" / "info.json").read_text()).get("features", {})
+    shapes = [tuple(f.get("shape", ())[:2]) for k, f in features.items() if k.startswith(IMAGE_PREFIX)]
+    return all(s == tuple(IMAGE_SIZE) for s in shapes)
 
 
 class LatentCache:
@@ -67,7 +83,7 @@ class LatentCache:
 
     @torch.no_grad()
     def build(self, batch: int = 16, progress: Optional[Callable[[int, int], None]] = None) -> "LatentCache":
-        """Encode every frame of every episode (resized to 256x384) unless already complete.
+        """Encode every frame of every episode (letterboxed to 256x384) unless already complete.
         `progress(done, total)` is called once per episode (skipped episodes included)."""
         from geact_server.data.dataset import resize_frames
 

@@ -13,25 +13,19 @@ from typing import Iterator, Optional, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from geact_proto import get_embodiment
+from geact_proto import IMAGE_SIZE, get_embodiment, letterbox
 
 from geact_server.data.samples import SampleConfig, build_index, clip_end, sample_indices
 from geact_server.normalization import NormStats, dim_mask
 from geact_server.schedule import ScheduleConfig
 
-IMAGE_SIZE = (256, 384)  # App. B.2: frames are resized to 256x384
-
 
 def resize_frames(frames: np.ndarray, size: tuple[int, int] = IMAGE_SIZE) -> torch.Tensor:
-    """uint8 [K, H, W, 3] -> uint8 [K, h, w, 3] (bilinear, antialiased when shrinking)."""
-    x = torch.from_numpy(np.ascontiguousarray(frames))
-    if tuple(x.shape[1:3]) == tuple(size):
-        return x
-    y = F.interpolate(x.permute(0, 3, 1, 2).float(), size=size, mode="bilinear", align_corners=False,
-                      antialias=bool(x.shape[1] > size[0] or x.shape[2] > size[1]))
-    return y.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).contiguous()
+    """uint8 [K, H, W, 3] -> uint8 [K, 256, 384, 3] (App. B.2: frames are 256x384), letterboxed:
+    the aspect ratio kept, then zero padding (geact_proto.letterbox), exactly as the gateway treats
+    a served frame, so the model trains on the pixels it is later served."""
+    return torch.from_numpy(np.ascontiguousarray(letterbox(frames, size)))
 
 
 def position_seed(seed: int, position: int, stream: int = 0) -> int:

@@ -1,7 +1,8 @@
 """geact_proto: the GE-Act wire contract (schemas, tensor codec, embodiments, Zenoh keys). No torch.
 
-Depends on numpy, msgpack and pydantic only (ml_dtypes optional, for bfloat16), so a robot can
-install it alone (docs/design.md section 5.4).
+Depends on numpy, msgpack and pydantic only (ml_dtypes optional, for bfloat16; Pillow optional,
+to letterbox camera frames that are not 256x384: images.py), so a robot can install it alone
+(docs/design.md section 5.4).
 """
 
 from geact_proto.codec import ARRAY_EXT_CODE, DEFAULT_MAX_BYTES, DTYPE_NAMES, decode_array, encode_array, packb, unpackb
@@ -16,6 +17,7 @@ from geact_proto.constants import (
                                IMAGE_SIZE,
                                KEYFRAME_STRIDE,
                                MAX_ACTION_DIM,
+                               MAX_IMAGE_SIDE,
                                MAX_INSTRUCTION_CHARS,
                                PREDICTED_FRAMES,
                                PROTOCOL_VERSION,
@@ -49,6 +51,7 @@ from geact_proto.errors import (
                                ValidationFailure,
                                error_from_envelope,
 )
+from geact_proto.images import letterbox
 from geact_proto.keys import (
                                ACTION_KEY_TEMPLATE,
                                FUTURES_KEY_TEMPLATE,
@@ -100,13 +103,15 @@ __all__ = [
     "UnsupportedMedia", "ValidationFailure", "error_from_envelope",
     # constants
     "CHUNK_SPAN", "CONTROL_HZ", "DENSE_ACTIONS", "DENSE_KEYFRAME_OFFSETS", "DENSE_KEYFRAMES", "DT", "EXECUTE_N",
-    "IMAGE_SIZE", "KEYFRAME_STRIDE", "MAX_ACTION_DIM", "MAX_INSTRUCTION_CHARS", "PREDICTED_FRAMES",
+    "IMAGE_SIZE", "KEYFRAME_STRIDE", "MAX_ACTION_DIM", "MAX_IMAGE_SIDE", "MAX_INSTRUCTION_CHARS", "PREDICTED_FRAMES",
     "PROTOCOL_VERSION", "SPARSE_ACTION_ROWS", "SPARSE_ACTIONS",
     # codec
     "ARRAY_EXT_CODE", "DEFAULT_MAX_BYTES", "DTYPE_NAMES", "decode_array", "encode_array", "packb", "unpackb",
     # embodiments
     "EMBODIMENT_REGISTRY", "EMBODIMENTS", "Embodiment", "embodiment_names", "get_embodiment", "pad_to_model",
     "unpad",
+    # images
+    "letterbox",
     # keys
     "ACTION_KEY_TEMPLATE", "FUTURES_KEY_TEMPLATE", "KEY_PREFIX", "OBSERVATION_KEY_TEMPLATE", "OFF_ACTION_PATH",
     "PIPELINE", "WORKER_STAGES", "Stage", "action_key", "futures_key", "liveliness_key", "liveliness_selector",

@@ -14,6 +14,10 @@ PROTOCOL_VERSION: Final[str] = "geact.v1"
 # (H, W) of every camera view: the CoAE downsamples 64x, so a 256x384 frame is a 4x6 = 24-token
 # latent grid (docs/design.md section 2).
 IMAGE_SIZE: Final[tuple[int, int]] = (256, 384)
+# The largest camera frame side a robot may send (POST /act, Zenoh, openpi): any H x W up to it is
+# letterboxed to IMAGE_SIZE (geact_proto/images.py). It bounds what one compressed JPEG/PNG may
+# decode to (12 MB; its header is read first), which the body cap alone does not.
+MAX_IMAGE_SIDE: Final[int] = 2048
 
 # Schedule (N_d, N_s, H) = (4, 2, 52) (eq. 6): one dense action per control step up to frame 52,
 # plus two sparse actions that partition the rest of the clip.

@@ -1,9 +1,13 @@
-"""Embodiments the model serves: joint layout, camera views, and the 32-d padding contract.
+"""Embodiments the model serves: joint layout and units, camera views, and the 32-d padding contract.
 
 One IDM serves every robot by zero-padding actions and proprio to MAX_ACTION_DIM (paper sec. 3,
 docs/design.md section 2): the dof and joint order here define which of the 32 dims are real. The
 order of `views` is the model's view-slot order (the SVP's view modulation is indexed by slot),
 so it must never be reordered for an existing embodiment.
+
+State and actions share one layout: `joint_names[i]` in `joint_units[i]`. An action is an absolute
+joint target in that unit, whatever frame a checkpoint was trained in (a delta-joints checkpoint adds
+the start state back before the wire: geact_server/normalization.py). GET /metadata publishes both.
 """
 
 from __future__ import annotations
@@ -19,6 +23,13 @@ from geact_proto.constants import MAX_ACTION_DIM
 from geact_proto.errors import ErrorCode, ValidationFailure
 
 MAX_VIEWS: Final[int] = 8
+# A joint's unit -> what a value means (GET /metadata's `units`). A unit is never redefined within
+# geact.v1 (docs/serving.md "Compatibility"); a new one is an addition.
+JOINT_UNITS: Final[Mapping[str, str]] = MappingProxyType({
+    "rad": "radians: a revolute joint's angle",
+    "open_fraction": "unitless in [0, 1]: a gripper's opening, 0 fully closed, 1 fully open",
+    "as_recorded": "the unit of the embodiment's training data (not pinned down by this package)",
+})
 
 
 @dataclass(frozen=True)
@@ -29,6 +40,7 @@ class Embodiment:
     dof: int
     views: tuple[str, ...]
     joint_names: tuple[str, ...]
+    joint_units: tuple[str, ...]  # one JOINT_UNITS key per joint, in joint_names order
     description: str = ""
     # Other stacks' camera names for our view slots, (alias, view) pairs: e.g. openpi's ALOHA
     # examples send "cam_high" for our "top". A tuple (not a dict) keeps the dataclass hashable.
@@ -43,6 +55,9 @@ class Embodiment:
                                     f"{len(self.joint_names)} names")
         if len(set(self.joint_names)) != len(self.joint_names):
             raise ValidationFailure(f"{self.name}.joint_names", "unique names", list(self.joint_names))
+        if len(self.joint_units) != self.dof or any(u not in JOINT_UNITS for u in self.joint_units):
+            raise ValidationFailure(f"{self.name}.joint_units", f"{self.dof} units (one per dof), each one of "
+                                    f"{list(JOINT_UNITS)}", list(self.joint_units))
         if not 1 <= len(self.views) <= MAX_VIEWS or len(set(self.views)) != len(self.views):
             raise ValidationFailure(f"{self.name}.views", f"1..{MAX_VIEWS} unique view names", list(self.views))
         aliases = [a for a, _ in self.view_aliases]
@@ -114,24 +129,29 @@ def _arm(side: str, joints: tuple[str, ...]) -> tuple[str, ...]:
 
 
 _VIPERX = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
+# ALOHA's convention, and the sim robot's (robot_client/sim/robot.py): joints in radians, the gripper
+# normalised to [0, 1] (0 closed, 1 open) and mapped onto the two finger slides.
+_VIPERX_UNITS = ("rad",) * 6 + ("open_fraction",)
 _AGIBOT = tuple(f"arm_joint{i}" for i in range(1, 8)) + ("gripper",)
+# No AgiBot data or robot is in this repository: the gripper's range and sense are its dataset's.
+_AGIBOT_UNITS = ("rad",) * 7 + ("as_recorded",)
 _AGIBOT_VIEWS = ("head", "left_wrist", "right_wrist")
 
 _ENTRIES: tuple[Embodiment, ...] = (
     Embodiment(
         name="aloha", dof=14, views=("top", "left_wrist", "right_wrist"),
-        joint_names=_arm("left", _VIPERX) + _arm("right", _VIPERX),
+        joint_names=_arm("left", _VIPERX) + _arm("right", _VIPERX), joint_units=_VIPERX_UNITS * 2,
         view_aliases=(("cam_high", "top"), ("cam_left_wrist", "left_wrist"), ("cam_right_wrist", "right_wrist")),
         description="Bimanual ALOHA, two ViperX arms (6 joints + gripper each); the MuJoCo sim "
                     "robot (gym-aloha MJCF, docs/design.md section 3)."),
     Embodiment(
         name="g1-op", dof=16, views=_AGIBOT_VIEWS,
-        joint_names=_arm("left", _AGIBOT) + _arm("right", _AGIBOT),
+        joint_names=_arm("left", _AGIBOT) + _arm("right", _AGIBOT), joint_units=_AGIBOT_UNITS * 2,
         description="AgiBot G1 (OP), dual 7-DoF arms + grippers; over 50% of the paper's "
                     "co-training mixture."),
     Embodiment(
         name="g2-90d", dof=16, views=_AGIBOT_VIEWS,
-        joint_names=_arm("left", _AGIBOT) + _arm("right", _AGIBOT),
+        joint_names=_arm("left", _AGIBOT) + _arm("right", _AGIBOT), joint_units=_AGIBOT_UNITS * 2,
         description="AgiBot G2 (90D), dual 7-DoF arms + grippers; the data-scarce embodiment "
                     "(under 2% of the paper's co-training mixture)."),
 )

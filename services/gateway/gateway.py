@@ -10,6 +10,8 @@ import asyncio
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
+from functools import lru_cache
+from importlib.metadata import PackageNotFoundError, version
 from typing import Any, Optional
 
 from geact_proto import (
@@ -34,6 +36,19 @@ from services.gateway.served_model import ServedModel, ask_served_model
 from services.gateway.settings import GatewaySettings
 
 log = logging.getLogger("geact.gateway")
+DISTRIBUTIONS = ("geact", "geact-proto")  # what /metadata's `versions` names (as `geact --version`)
+
+
+@lru_cache(maxsize=1)
+def installed_versions() -> dict[str, str]:
+    """The server's package versions: a client tells which release it talks to (CHANGELOG.md)."""
+    out = {}
+    for dist in DISTRIBUTIONS:
+        try:
+            out[dist] = version(dist)
+        except PackageNotFoundError:  # run from a source tree that was never installed
+            out[dist] = "not installed"
+    return out
 
 
 class Gateway:
@@ -70,13 +85,16 @@ class Gateway:
         return self.orchestrator.model
 
     async def metadata(self) -> Metadata:
-        """GET /metadata and openpi's metadata frame: the chunk cadence is the served model's, and
-        the protocol's defaults only until a worker has reported one."""
+        """GET /metadata and openpi's metadata frame: the chunk cadence and the embodiments are the
+        served model's, and the protocol's defaults (every registered embodiment) only until a
+        worker has reported them."""
         served = await self.served_model()
-        keys = dict(action_key=ACTION_KEY_TEMPLATE, observation_key=OBSERVATION_KEY_TEMPLATE)
+        common = dict(action_key=ACTION_KEY_TEMPLATE, observation_key=OBSERVATION_KEY_TEMPLATE,
+                      versions=installed_versions())
         if served is None:
-            return Metadata.default(model=self.settings.model_name or "unknown", **keys)
-        return Metadata.default(model=served.name, execute_n=served.execute_n, dt=served.dt, **keys)
+            return Metadata.default(model=self.settings.model_name or "unknown", **common)
+        return Metadata.default(model=served.name, execute_n=served.execute_n, dt=served.dt,
+                                embodiments=served.embodiments, **common)
 
     async def act(self, req: ActRequest, *, publish: bool, parse_ms: Optional[float] = None) -> ActionChunk:
         """`parse_ms`: what decoding the body cost the caller (HTTP, openpi), for the console.
@@ -84,7 +102,9 @@ class Gateway:
         (`_follow`: GET /futures/{chunk_id} and the robot's futures key)."""
         t0 = time.perf_counter()
         with self.admission.admit():  # 503 at once while the gateway shuts down
-            await self.served_model()
+            served = await self.served_model()
+            if served is not None:  # else the orchestrator answers 503 (no report: no cadence either)
+                served.check_embodiment(req.observation.embodiment)  # before any stage costs anything
             chunk, decode = await self.admission.guard(self.orchestrator.act(req.observation, req.return_future))
         if decode is not None:
             self._follow(chunk, decode, t0)

@@ -1,7 +1,9 @@
 """Image fields of POST /act: base64 (JSON), JPEG/PNG bytes or uint8 arrays (msgpack); PNG out.
 
-The declared size is checked from the header BEFORE decoding, so a decompression bomb or a
-wrong-size upload costs nothing and the error names the view and both sizes.
+Any size up to MAX_IMAGE_SIDE per side is taken; the Observation letterboxes it to 256x384
+(geact_proto/images.py, the policy training uses too). The declared size is checked from the
+header BEFORE decoding, so a decompression bomb or an oversized upload costs nothing and the
+error names the view and both sizes.
 """
 
 from __future__ import annotations
@@ -13,13 +15,13 @@ from typing import Any
 
 import numpy as np
 
-from geact_proto import IMAGE_SIZE, ValidationFailure
+from geact_proto import IMAGE_SIZE, MAX_IMAGE_SIDE, ValidationFailure
 from geact_proto.schemas._arrays import describe
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC = b"\xff\xd8\xff"
-EXPECTED = (f"a base64 JPEG or PNG (JSON), JPEG/PNG bytes or a uint8 [{IMAGE_SIZE[0]}, {IMAGE_SIZE[1]}, 3] array "
-            "(msgpack)")
+EXPECTED = (f"a base64 JPEG or PNG (JSON), JPEG/PNG bytes or a uint8 [H, W, 3] array (msgpack), "
+            f"H and W at most {MAX_IMAGE_SIDE}")
 
 
 def _b64(text: str, field: str) -> bytes:
@@ -49,9 +51,9 @@ def decode_image(value: Any, field: str) -> Any:
     try:
         img = Image.open(io.BytesIO(raw))
         w, h = img.size
-        if (h, w) != IMAGE_SIZE:
-            raise ValidationFailure(field, f"an image of {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]} (HxW)",
-                                    f"a {img.format} of {h}x{w}")
+        if not (1 <= h <= MAX_IMAGE_SIDE and 1 <= w <= MAX_IMAGE_SIDE):
+            raise ValidationFailure(field, f"an image of at most {MAX_IMAGE_SIDE}x{MAX_IMAGE_SIDE} (HxW; "
+                                    f"letterboxed to {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]})", f"a {img.format} of {h}x{w}")
         arr = np.asarray(img.convert("RGB"), dtype=np.uint8)  # convert() forces the full decode
     except ValidationFailure:
         raise

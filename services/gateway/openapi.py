@@ -13,15 +13,16 @@ from geact_proto import (
     DENSE_ACTIONS,
     EMBODIMENT_REGISTRY,
     EMBODIMENTS,
-    EXECUTE_N,
     IMAGE_SIZE,
     MAX_ACTION_DIM,
+    MAX_IMAGE_SIDE,
     MAX_INSTRUCTION_CHARS,
     SPARSE_ACTIONS,
     Observation,
 )
 from geact_proto.keys import ROBOT_ID_RE
 
+from services.gateway.openapi_chunk import chunk_responses
 from services.gateway.request import FIELDS, MSGPACK, ActRequest
 
 H, W = IMAGE_SIZE
@@ -34,15 +35,20 @@ ACT_SUMMARY = f"Observation -> action chunk ({DENSE_ACTIONS} dense + {SPARSE_ACT
 
 def _json_schema() -> dict[str, Any]:
     properties = {
-        "embodiment": {"type": "string", "enum": list(EMBODIMENTS), "example": EXAMPLE.name},
+        "embodiment": {"type": "string", "enum": list(EMBODIMENTS), "example": EXAMPLE.name,
+                       "description": "a registered embodiment that the loaded model serves (GET /metadata "
+                                      "embodiments; another one is refused with 422 naming this field)"},
         "instruction": {"type": "string", "minLength": 1, "maxLength": MAX_INSTRUCTION_CHARS},
         "images": {"type": "object",
-                   "description": f"view name -> base64 JPEG or PNG of {H}x{W} (HxW), one per view of the "
-                                  f"embodiment ({VIEWS}; GET /metadata)",
+                   "description": f"view name -> base64 JPEG or PNG, one per view of the embodiment ({VIEWS}; "
+                                  f"GET /metadata), any size up to {MAX_IMAGE_SIDE}x{MAX_IMAGE_SIDE} (HxW): "
+                                  f"resized with the aspect ratio kept, then zero-padded to {H}x{W}; a {H}x{W} "
+                                  "image is used as it is",
                    "propertyNames": {"enum": sorted({v for e in EMBODIMENT_REGISTRY.values() for v in e.views})},
                    "additionalProperties": {"type": "string", "format": "byte"}},
         "state": {"type": "array", "items": {"type": "number"}, "minItems": 1, "maxItems": MAX_ACTION_DIM,
-                  "description": f"proprio: the embodiment's dof finite floats ({DOFS})",
+                  "description": f"proprio: the embodiment's dof finite floats ({DOFS}), in GET /metadata's "
+                                 "joint_names order and joint_units",
                   "example": [0.0] * EXAMPLE.dof},
         "robot_id": {"type": "string", "default": Observation.model_fields["robot_id"].default,
                      "pattern": f"^{ROBOT_ID_RE.pattern}$"},
@@ -60,13 +66,11 @@ ACT_OPENAPI: dict[str, Any] = {
         "content": {
             "application/json": {"schema": _json_schema()},
             MSGPACK: {"schema": {"type": "string", "format": "binary",
-                                 "description": f"the same fields; images as JPEG/PNG bytes or uint8 [{H},{W},3] "
-                                                "arrays in the geact tensor codec"}},
+                                 "description": "the same fields; images as JPEG/PNG bytes or uint8 [H, W, 3] "
+                                                f"arrays (H, W <= {MAX_IMAGE_SIDE}) in the geact tensor codec"}},
         },
     },
-    "responses": {"200": {"description": f"geact_proto.ActionChunk: actions [{DENSE_ACTIONS}, dof], sparse_actions "
-                                         f"[{SPARSE_ACTIONS}, dof], execute the first {EXECUTE_N} (JSON, or "
-                                         f"msgpack with Accept: {MSGPACK})"},
+    "responses": {"200": chunk_responses(MSGPACK),
                   "401": {"description": "missing/wrong bearer token"},
                   "408": {"description": "the body did not arrive within the body timeout (slow client)"},
                   "413": {"description": "body over the cap"},

@@ -32,8 +32,8 @@ from http import HTTPStatus
 from typing import Any, Optional
 
 from geact_proto import (
-    EMBODIMENT_REGISTRY,
     IMAGE_SIZE,
+    MAX_IMAGE_SIDE,
     Metadata,
     ProtocolError,
     Unauthenticated,
@@ -80,14 +80,17 @@ def error_text(err: BaseException) -> str:
 
 
 def metadata_doc(metadata: Metadata, default_embodiment: str) -> dict[str, Any]:
-    """GET /metadata's document (the served model's), plus the openpi section."""
+    """GET /metadata's document (the served model's), plus the openpi section for the embodiments
+    that model serves."""
     doc = metadata.to_wire()
+    served = [get_embodiment(name) for name in metadata.embodiments]
     doc["openpi"] = {
         "embodiment": default_embodiment,
-        "cameras": {name: openpi_obs.cameras(e) for name, e in EMBODIMENT_REGISTRY.items()},
-        "view_aliases": {name: e.alias_to_view for name, e in EMBODIMENT_REGISTRY.items()},
+        "cameras": {e.name: openpi_obs.cameras(e) for e in served},
+        "view_aliases": {e.name: e.alias_to_view for e in served},
         "image_size": list(IMAGE_SIZE),
-        "images": "uint8 CHW or HWC, any size: resized with the aspect ratio kept and zero padding",
+        "images": f"uint8 CHW or HWC, at most {MAX_IMAGE_SIDE} per side: resized with the aspect ratio kept "
+                  "and zero padding (the policy of every path, geact_proto.letterbox)",
         "fields": list(openpi_obs.FIELDS),
     }
     return doc

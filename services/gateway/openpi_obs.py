@@ -8,9 +8,10 @@ shape) so a frame can never build an object array, and we encode replies the sam
 openpi-client's own unpacker reads them.
 
 An openpi ALOHA observation is {"images": {"cam_high", "cam_left_wrist", "cam_right_wrist":
-uint8 CHW or HWC, any size}, "state": [14], "prompt": str}; camera names map to our view slots
-through the embodiment registry's `view_aliases`, images are resized with the aspect ratio kept
-and zero padding (the rule of openpi's client-side `image_tools.resize_with_pad`) to 256x384.
+uint8 CHW or HWC, up to 2048 per side}, "state": [14], "prompt": str}; camera names map to our view
+slots through the embodiment registry's `view_aliases`, images are letterboxed to 256x384 by
+geact_proto.letterbox, the policy of every path (openpi's client-side `image_tools.resize_with_pad`
+arithmetic, so an image padded there is not resampled a second way here).
 Every failure is a ValidationFailure naming the field in openpi's terms ("images.cam_high",
 "state[3]", "prompt"), like POST /act names its own fields.
 """
@@ -23,9 +24,9 @@ from typing import Any, Mapping
 import msgpack
 import numpy as np
 
-from geact_proto import IMAGE_SIZE, Embodiment, Observation, ProtocolError, ValidationFailure, get_embodiment
+from geact_proto import MAX_IMAGE_SIDE, Embodiment, Observation, ProtocolError, ValidationFailure, get_embodiment
 from geact_proto.schemas._arrays import describe
-from geact_proto.schemas._fields import check_instruction, check_state_dof, coerce_state
+from geact_proto.schemas._fields import check_camera_frame, check_instruction, check_state_dof, coerce_state
 
 from services.gateway.request import ActRequest
 
@@ -36,7 +37,7 @@ MAX_NDIM = 8
 MAX_DEPTH = 16
 FIELDS = ("images", "state", "prompt", "embodiment", "robot_id")
 DEFAULT_EMBODIMENT = "aloha"
-IMAGE_EXPECTED = "a uint8 image array of shape (3, H, W) or (H, W, 3)"
+IMAGE_EXPECTED = f"a uint8 image array of shape (3, H, W) or (H, W, 3), 1 <= H, W <= {MAX_IMAGE_SIDE}"
 
 
 # --------------------------------------------------------------------------- msgpack-numpy
@@ -129,26 +130,9 @@ def pack(doc: Any) -> bytes:
 
 # --------------------------------------------------------------------------- images
 
-def resize_with_pad(img: np.ndarray, height: int, width: int) -> np.ndarray:
-    """uint8 [h, w, 3] -> [height, width, 3]: scale by the tighter ratio (aspect kept, bilinear),
-    then centre on zeros. Same arithmetic as openpi's client-side resize_with_pad, so an image that
-    went through it there and comes back here is scaled once per side."""
-    h, w = img.shape[:2]
-    if (h, w) == (height, width):
-        return img
-    from PIL import Image
-
-    ratio = max(w / width, h / height)
-    rh, rw = max(1, int(h / ratio)), max(1, int(w / ratio))
-    resized = np.asarray(Image.fromarray(np.ascontiguousarray(img)).resize((rw, rh), resample=Image.BILINEAR))
-    out = np.zeros((height, width, 3), np.uint8)
-    top, left = max(0, int((height - rh) / 2)), max(0, int((width - rw) / 2))
-    out[top:top + rh, left:left + rw] = resized
-    return out
-
-
 def to_view_image(x: Any, field: str) -> np.ndarray:
-    """A camera image as openpi clients send it (uint8, CHW or HWC, any size) -> uint8 [256, 384, 3]."""
+    """A camera image as openpi clients send it (uint8, CHW or HWC) -> uint8 [256, 384, 3],
+    letterboxed here so a size error names the client's camera (`images.cam_high`)."""
     if not isinstance(x, np.ndarray) or x.dtype != np.uint8 or x.ndim != 3 or min(x.shape) < 1:
         raise ValidationFailure(field, IMAGE_EXPECTED, describe(x))
     if x.shape[-1] == 3:
@@ -157,7 +141,7 @@ def to_view_image(x: Any, field: str) -> np.ndarray:
         hwc = np.transpose(x, (1, 2, 0))
     else:
         raise ValidationFailure(field, IMAGE_EXPECTED, describe(x))
-    return np.ascontiguousarray(resize_with_pad(hwc, *IMAGE_SIZE))
+    return np.ascontiguousarray(check_camera_frame(np.ascontiguousarray(hwc), field))
 
 
 # --------------------------------------------------------------------------- observation

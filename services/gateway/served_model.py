@@ -1,8 +1,10 @@
 """The model the workers serve, as their health replies say (services/worker.py:Worker.health): its
-name and its chunk cadence, `execute_n` and `dt`, which come from the loaded checkpoint's
-ScheduleConfig (the numbers `Policy.infer` puts in an in-process chunk). The gateway keeps no copy
-of its own: every chunk and /metadata carry what the workers report, so a model trained to execute
-20 actions at 15 Hz is served as one."""
+name, its chunk cadence, `execute_n` and `dt`, which come from the loaded checkpoint's
+ScheduleConfig (the numbers `Policy.infer` puts in an in-process chunk), and the embodiments its
+config serves (PolicyConfig.embodiments). The gateway keeps no copy of its own: every chunk and
+/metadata carry what the workers report, so a model trained to execute 20 actions at 15 Hz is
+served as one, and an observation for an embodiment it does not serve is refused at the door
+(`check_embodiment`), before any stage runs, on every front door alike (Gateway.act)."""
 
 from __future__ import annotations
 
@@ -12,6 +14,8 @@ from typing import Any, Optional
 
 import msgpack
 
+from geact_proto import EMBODIMENTS, ValidationFailure
+
 from services.zrpc import HEALTH_SELECTOR
 
 
@@ -20,6 +24,9 @@ class ServedModel:
     name: str
     execute_n: int
     dt: float
+    # the registered embodiments the checkpoint serves, in its order; every registered one when an
+    # older worker does not report them (its IDM worker still refuses the others, later)
+    embodiments: tuple[str, ...] = EMBODIMENTS
 
     @classmethod
     def from_health(cls, doc: Any) -> "ServedModel":
@@ -31,7 +38,20 @@ class ServedModel:
             raise ValueError(f"health reply: expected a model name and execute_n >= 1, got {name!r}, {n!r}")
         if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"health reply: expected dt > 0 seconds, got {dt!r}")
-        return cls(name, n, float(dt))
+        embodiments = doc.get("embodiments", EMBODIMENTS)
+        if not isinstance(embodiments, (list, tuple)) or not all(isinstance(e, str) for e in embodiments):
+            raise ValueError(f"health reply: expected a list of embodiment names, got {embodiments!r}")
+        # A name this gateway's geact_proto does not register could not be parsed from a request anyway.
+        known = tuple(e for e in embodiments if e in EMBODIMENTS)
+        if not known:
+            raise ValueError(f"health reply: expected at least one registered embodiment, got {embodiments!r}")
+        return cls(name, n, float(dt), known)
+
+    def check_embodiment(self, embodiment: str) -> None:
+        """422 naming `embodiment` unless this model serves it (GET /metadata lists the ones it does)."""
+        if embodiment not in self.embodiments:
+            raise ValidationFailure("embodiment", f"one of {list(self.embodiments)} (served by model {self.name!r})",
+                                    embodiment)
 
 
 def ask_served_model(session: Any, timeout_s: float = 0.5) -> Optional[ServedModel]:

@@ -17,6 +17,7 @@ from geact_proto import (
     pad_to_model,
     unpad,
 )
+from geact_proto.embodiments import JOINT_UNITS
 
 
 def test_registry_contents() -> None:
@@ -32,10 +33,20 @@ def test_registry_contents() -> None:
         assert emb.joint_names[7] == "left_gripper" and emb.joint_names[15] == "right_gripper"
 
 
+def test_aloha_units_are_the_sim_robots():
+    """Arm joints in radians, grippers 0 closed .. 1 open: what robot_client/sim/robot.py commands
+    (its limits clamp a gripper to [0, 1]) and what /metadata tells a client."""
+    aloha = get_embodiment("aloha")
+    for i, (name, unit) in enumerate(zip(aloha.joint_names, aloha.joint_units)):
+        assert unit == ("open_fraction" if name.endswith("gripper") else "rad"), (i, name, unit)
+    assert "0 fully closed, 1 fully open" in JOINT_UNITS["open_fraction"]
+
+
 def test_every_entry_is_consistent(embodiment: str) -> None:
     emb = EMBODIMENT_REGISTRY[embodiment]
     assert emb.name == embodiment and emb.description
-    assert len(emb.joint_names) == emb.dof <= MAX_ACTION_DIM
+    assert len(emb.joint_names) == len(emb.joint_units) == emb.dof <= MAX_ACTION_DIM
+    assert set(emb.joint_units) <= set(JOINT_UNITS)
     assert emb.head_view == emb.views[0]
     mask = emb.action_mask()
     assert mask.dtype == bool and mask.shape == (MAX_ACTION_DIM,) and mask.sum() == emb.dof and mask[: emb.dof].all()
@@ -68,9 +79,11 @@ def test_pad_helpers_reject_bad_shapes() -> None:
     (dict(views=()), "x.views"),
     (dict(views=("a", "a")), "x.views"),
     (dict(views=tuple("abcdefghi")), "x.views"),
+    (dict(joint_units=("rad",)), "x.joint_units"),
+    (dict(joint_units=("rad", "degrees")), "x.joint_units"),
 ])
 def test_post_init_validation(kwargs: dict, field: str) -> None:
-    base = dict(name="x", dof=2, views=("top",), joint_names=("a", "b"))
+    base = dict(name="x", dof=2, views=("top",), joint_names=("a", "b"), joint_units=("rad", "rad"))
     with pytest.raises(ValidationFailure) as info:
         Embodiment(**{**base, **kwargs})
     assert info.value.field == field

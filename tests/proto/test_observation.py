@@ -70,9 +70,10 @@ def test_extra_view(embodiment: str) -> None:
 @pytest.mark.parametrize("bad, received", [
     (np.zeros((10, 10, 3), np.float32), "float32 array of shape (10, 10, 3)"),
     (np.zeros((256, 384, 3), np.float32), "float32 array of shape (256, 384, 3)"),
-    (np.zeros((384, 256, 3), np.uint8), "uint8 array of shape (384, 256, 3)"),
     (np.zeros((256, 384), np.uint8), "uint8 array of shape (256, 384)"),
     (np.zeros((256, 384, 4), np.uint8), "uint8 array of shape (256, 384, 4)"),
+    (np.zeros((0, 384, 3), np.uint8), "uint8 array of shape (0, 384, 3)"),
+    (np.zeros((2049, 8, 3), np.uint8), "uint8 array of shape (2049, 8, 3)"),
     ([[0, 0, 0]], "list of length 1"),
 ])
 def test_bad_image(embodiment: str, bad: Any, received: str) -> None:
@@ -81,8 +82,25 @@ def test_bad_image(embodiment: str, bad: Any, received: str) -> None:
     images[view] = bad
     err = failure(embodiment, images=images)
     assert err.field == f"images.{view}"
-    assert err.envelope.expected == "uint8 array of shape (256, 384, 3)"
+    assert err.envelope.expected == "uint8 array of shape (H, W, 3), 1 <= H, W <= 2048 (letterboxed to 256x384)"
     assert err.envelope.received == received
+
+
+@pytest.mark.parametrize("shape", [(480, 640), (240, 320), (384, 256), (1, 1), (2048, 2048)])
+def test_any_size_is_letterboxed_to_the_model_size(shape: tuple[int, int]) -> None:
+    """The Observation holds what the model sees: geact_proto.letterbox of what was sent, the policy
+    training applies too (tests/proto/test_images.py checks the policy itself)."""
+    from geact_proto import letterbox
+
+    sent = np.random.default_rng(sum(shape)).integers(0, 256, (*shape, 3), dtype=np.uint8)
+    obs = Observation(**observation_kwargs(images={v: sent for v in get_embodiment("aloha").views}))
+    assert all(np.array_equal(img, letterbox(sent)) and img.shape == (256, 384, 3) for img in obs.images.values())
+
+
+def test_a_model_sized_image_is_kept_as_sent() -> None:
+    sent = image(5)
+    obs = Observation(**observation_kwargs(images={v: sent for v in get_embodiment("aloha").views}))
+    assert obs.images["top"] is sent
 
 
 @pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])

@@ -189,13 +189,35 @@ def test_metadata_default_matches_registry_and_constants() -> None:
     assert wire["observation_key"] == "geact/v1/robots/{robot_id}/observations"
     for name in gp.EMBODIMENTS:
         emb = get_embodiment(name)
-        assert wire["embodiments"][name] == {"dof": emb.dof, "views": list(emb.views)}
+        assert wire["embodiments"][name] == {"dof": emb.dof, "views": list(emb.views),
+                                             "joint_names": list(emb.joint_names),
+                                             "joint_units": list(emb.joint_units)}
+    assert set(wire["units"]) == {u for name in gp.EMBODIMENTS for u in get_embodiment(name).joint_units}
+    assert wire["actions"].startswith("absolute joint targets") and "letterboxed" in wire["images"]
     with pytest.raises(ValidationFailure) as info:
         Metadata.from_wire({**wire, "protocol": "geact.v0"})
     assert info.value.envelope.code is gp.ErrorCode.PROTOCOL_MISMATCH
     with pytest.raises(ValidationFailure) as info:
         Metadata.from_wire({**wire, "chunk": {**wire["chunk"], "dense": "many"}})
     assert info.value.field == "chunk.dense"
+
+
+def test_metadata_lists_only_the_served_embodiments_and_their_units() -> None:
+    wire = Metadata.default(model="m", embodiments=("aloha",), versions={"geact": "9.9"}).to_wire()
+    assert list(wire["embodiments"]) == ["aloha"] and wire["versions"] == {"geact": "9.9"}
+    assert wire["units"] == {u: gp.embodiments.JOINT_UNITS[u] for u in ("rad", "open_fraction")}
+
+
+def test_metadata_reads_older_and_newer_documents() -> None:
+    """geact.v1 replies only gain fields (docs/serving.md "Compatibility"): a geact 0.1.0 document
+    (no joint names, units, versions) and one with fields this client does not know both parse."""
+    wire = Metadata.default(model="m").to_wire()
+    old = {k: v for k, v in wire.items() if k not in ("versions", "actions", "units", "images")}
+    old["embodiments"] = {"aloha": {"dof": 14, "views": ["top", "left_wrist", "right_wrist"]}}
+    assert Metadata.from_wire(old).embodiments["aloha"].joint_names == ()
+    newer = {**wire, "later": 1, "chunk": {**wire["chunk"], "later": 2},
+             "embodiments": {name: {**info, "later": 3} for name, info in wire["embodiments"].items()}}
+    assert Metadata.from_wire(newer) == Metadata.from_wire(wire)
 
 
 def test_pydantic_lets_validation_failure_through() -> None:

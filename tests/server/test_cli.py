@@ -42,6 +42,19 @@ def test_bench_json_shape():
     assert side["runtimes"]["default"]["max_abs_action_diff"] < 1e-4
 
 
+def test_bench_compiles_nothing_by_default():
+    """`geact bench --preset small`, the README's everyday command, compiled twice before it timed
+    anything; the compiled runtimes are asked for by name now (its --help says how)."""
+    import typer
+
+    from geact_server.runtime import get_runtime
+
+    params = {p.name: p for p in typer.main.get_command(app).commands["bench"].params}
+    default = params["runtime"].default.split(",")
+    assert default and not any(get_runtime(r).compile for r in default)
+    assert "compiled-cpp" in params["runtime"].help
+
+
 def test_bench_wrong_runtime_names_the_choices():
     r = runner.invoke(app, ["bench", "--preset", "debug", "--runtime", "eagr"])
     assert r.exit_code != 0 and "eager" in r.output

@@ -112,7 +112,7 @@ def test_unaddressable_observations_leave_the_subscriber_serving(robot):
     for key in ("geact/v1/robots/bad.id/observations", "geact/v1/robots/" + "x" * 65 + "/observations"):
         session.put(key, b"\xc1")  # no robot id to answer: dropped, counted, logged
     big = packb(dict(msgpack_doc(), images={v: np.zeros((1024, 1024, 3), np.uint8) for v in VIEWS}))
-    check_answer(_ask(session, sub, big))  # over max_observation_bytes? no: a wrong size, named
+    check_answer(_ask(session, sub, big))  # under max_observation_bytes, within MAX_IMAGE_SIDE: letterboxed
     raw = _ask(session, sub, packb(msgpack_doc()))
     assert ActionChunk.unpackb(raw).robot_id == ROBOT  # still serving
     metrics = client.get("/metrics").text

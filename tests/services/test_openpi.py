@@ -35,7 +35,7 @@ from geact_proto.zconfig import ZenohSettings  # noqa: E402
 from services.batching import BatchSettings  # noqa: E402
 from services.gateway import GatewaySettings, StageTimeouts, create_app  # noqa: E402
 from services.gateway.openpi import OpenpiSettings  # noqa: E402
-from services.gateway.openpi_obs import resize_with_pad, to_view_image  # noqa: E402
+from services.gateway.openpi_obs import to_view_image  # noqa: E402
 from services.launcher import free_port  # noqa: E402
 from tests.fixtures.bodies import frame  # noqa: E402
 from tests.fixtures.network import endpoint, popen, wait_for  # noqa: E402
@@ -156,10 +156,14 @@ def test_bad_observations_name_the_field_and_keep_the_connection(policy_client):
     assert policy_client.infer(good)["actions"].shape == (52, 14)
 
 
-def test_resize_with_pad_matches_openpi_helpers():
+def test_letterbox_matches_openpi_helpers():
+    """openpi's endpoint uses the policy of every path (geact_proto.letterbox), whose arithmetic is
+    openpi's client-side helper: an image padded there is not resampled a second way here."""
+    from geact_proto import letterbox
+
     for shape in [(224, 224), (480, 640), (100, 50), (256, 384), (300, 301), (1, 400)]:
         img = frame(sum(shape), shape=(*shape, 3))
-        ours = resize_with_pad(img, 256, 384)
+        ours = letterbox(img)
         assert ours.shape == (256, 384, 3)
         if min(shape) > 1:  # openpi's helper fails on a side that would round to 0 pixels
             assert np.array_equal(ours, image_tools.resize_with_pad(img, 256, 384)), shape
@@ -284,7 +288,7 @@ def test_view_aliases_in_the_registry():
 
     aloha = get_embodiment("aloha")
     assert aloha.alias_to_view == {"cam_high": "top", "cam_left_wrist": "left_wrist", "cam_right_wrist": "right_wrist"}
-    base = dict(name="x", dof=1, views=("a", "b"), joint_names=("j",))
+    base = dict(name="x", dof=1, views=("a", "b"), joint_names=("j",), joint_units=("rad",))
     Embodiment(**base, view_aliases=(("cam_a", "a"),))
     for bad in ((("cam", "c"),), (("cam", "a"), ("cam", "b")), (("b", "a"),)):  # no such view, twice, another view
         with pytest.raises(ValidationFailure) as info:

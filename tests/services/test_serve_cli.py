@@ -38,7 +38,7 @@ def test_todays_serve_flags_stay():
     opts = {o for p in cmd.params for o in p.opts}
     for flag in ("--preset --checkpoint --http-host --http-port --zenoh-listen --replicas --torch-threads --runtime "
                  "--max-batch --max-wait-ms --stage-timeout --ready-timeout --state-file --openpi-port "
-                 "--worker-metrics-port --grace --keep-going").split():  # today's spellings, and --grace (grace_s) new
+                 "--worker-metrics-port --grace --keep-going --drain-timeout --dtype").split():  # today's, and the new
         assert flag in opts, flag
 
 
@@ -68,13 +68,13 @@ def test_serve_flags_parse_to_the_same_settings(served, tmp_path):
                   "tcp/127.0.0.1:7555", "--replicas", "svp=2,idm=3", "--torch-threads", "2", "--runtime", "eager",
                   "--max-batch", "4", "--max-wait-ms", "2.5", "--stage-timeout", "7", "--ready-timeout", "60",
                   "--state-file", str(tmp_path / "state.json"), "--openpi-port", "8001", "--worker-metrics-port",
-                  "9300", "--grace", "2")
+                  "9300", "--grace", "2", "--drain-timeout", "1", "--dtype", "bf16")
     assert r.exit_code == 0, r.output
     assert s == ServeSettings(preset="debug", checkpoint=None, http_host="0.0.0.0", http_port=8123,
                               zenoh_listen="tcp/127.0.0.1:7555", replicas=parse_replicas("svp=2,idm=3"),
-                              torch_threads=2, runtime="eager", batch=BatchSettings(4, 2.5), stage_timeout_s=7.0,
-                              ready_timeout_s=60.0, grace_s=2.0, state_file=str(tmp_path / "state.json"),
-                              openpi_port=8001, worker_metrics_port=9300)
+                              torch_threads=2, runtime="eager", dtype="bf16", batch=BatchSettings(4, 2.5),
+                              stage_timeout_s=7.0, ready_timeout_s=60.0, grace_s=2.0, drain_timeout_s=1.0,
+                              state_file=str(tmp_path / "state.json"), openpi_port=8001, worker_metrics_port=9300)
     r, s = served("--preset", "debug")
     assert r.exit_code == 0 and s == ServeSettings(preset="debug")  # the defaults are the fields'
 
@@ -84,6 +84,8 @@ def test_serve_flags_parse_to_the_same_settings(served, tmp_path):
     (["--preset", "debug", "--runtime", "eagr"], ["--runtime", "eager"]),
     (["--preset", "debug", "--checkpoint", "/x"], ["not both"]),
     (["--preset", "debug", "--torch-threads", "0"], ["--torch-threads"]),
+    (["--preset", "debug", "--dtype", "float64"], ["--dtype", "'fp32', 'bf16', 'fp16'"]),
+    (["--preset", "debug", "--drain-timeout", "-1"], ["--drain-timeout"]),
 ])
 def test_serve_bad_values_name_the_flag(served, argv, says):
     r, s = served(*argv)
@@ -118,7 +120,7 @@ def test_todays_worker_and_gateway_flags_stay():
     assert defaults("worker") == {
         "kind": None, "--connect": DEFAULT_ENDPOINT, "--listen": "", "--mode": "peer", "--preset": None,
         "--checkpoint": None, "--seed": 0, "--worker-id": None, "--max-batch": 8, "--max-wait-ms": 1.0,
-        "--torch-threads": 1, "--runtime": "default", "--device": "cpu", "--metrics-port": None,
+        "--torch-threads": 1, "--runtime": "default", "--dtype": "fp32", "--device": "cpu", "--metrics-port": None,
         "--metrics-host": "127.0.0.1", "--log-level": "info"}
     assert defaults("gateway") == {
         "--zenoh-listen": DEFAULT_ENDPOINT, "--connect": "", "--mode": "peer", "--http-host": "127.0.0.1",
@@ -240,14 +242,15 @@ def test_gateway_bad_values_name_the_flag(gateway_cli, argv, says):
 
 # Non-default values in every field that has a flag (preset and checkpoint exclude each other: two of each).
 SERVE = [ServeSettings(preset="debug", http_host="0.0.0.0", http_port=8123, zenoh_listen="tcp/127.0.0.1:7555",
-                       replicas=parse_replicas("svp=2,idm=3"), torch_threads=2, runtime="eager",
+                       replicas=parse_replicas("svp=2,idm=3"), torch_threads=2, runtime="eager", dtype="fp16",
                        batch=BatchSettings(4, 2.5), stage_timeout_s=7.0, ready_timeout_s=60.0, grace_s=2.0,
-                       state_file="/s.json", openpi_port=8001, worker_metrics_port=9300, keep_going=True),
+                       drain_timeout_s=0.5, state_file="/s.json", openpi_port=8001, worker_metrics_port=9300,
+                       keep_going=True),
          ServeSettings(checkpoint="/ckpt")]
 WORKER = [WorkerSettings(kind="svp", zenoh=ZenohSettings(mode="client", listen=("tcp/127.0.0.1:7001",),
                                                          connect=("tcp/a:7447", "tcp/b:7447")),
                          preset="small", seed=3, worker_id="w1", batch=BatchSettings(4, 2.5), torch_threads=2,
-                         device="cuda:0", runtime="compiled", metrics_port=0, metrics_host="0.0.0.0",
+                         device="cuda:0", runtime="compiled", dtype="bf16", metrics_port=0, metrics_host="0.0.0.0",
                          log_level="debug"),
           WorkerSettings(kind="idm", checkpoint="/ckpt", zenoh=ZenohSettings())]
 GATEWAY = [GatewaySettings(zenoh=ZenohSettings(mode="client", listen=(), connect=("tcp/router:7447",)),
@@ -303,12 +306,13 @@ def test_the_launcher_writes_each_childs_settings_as_its_flags():
     assert list(calls) == ["gateway", "grounding-0", "svp-0", "svp-1", "idm-0", "idm-1", "idm-2"]
     assert calls["gateway"][0] == "gateway" and parse_argv(GatewaySettings, calls["gateway"][1:]) == GatewaySettings(
         zenoh=ZenohSettings(listen=("tcp/127.0.0.1:7555",)), timeouts=StageTimeouts.uniform(7.0),
-        model_name="geact-debug", instance_id=stack.instance, http_host="0.0.0.0", http_port=8123, openpi_port=8001)
+        model_name="geact-debug", instance_id=stack.instance, http_host="0.0.0.0", http_port=8123, openpi_port=8001,
+        drain_timeout_s=0.5)
     for port, name in enumerate(list(calls)[1:], start=9300):
         assert calls[name][:2] == ["worker", name.rsplit("-", 1)[0]]
         assert parse_argv(WorkerSettings, calls[name][1:]) == WorkerSettings(
             kind=name.rsplit("-", 1)[0], zenoh=ZenohSettings(connect=("tcp/127.0.0.1:7555",)), preset="debug",
-            batch=BatchSettings(4, 2.5), torch_threads=2, runtime="eager", metrics_port=port)
+            batch=BatchSettings(4, 2.5), torch_threads=2, runtime="eager", dtype="fp16", metrics_port=port)
     stack, calls = _spawned(ServeSettings(checkpoint="/ckpt"))
     assert parse_argv(GatewaySettings, calls["gateway"][1:]) == GatewaySettings(model_name="geact",
                                                                                 instance_id=stack.instance)
@@ -319,3 +323,22 @@ def test_the_launcher_writes_each_childs_settings_as_its_flags():
 def test_serve_reports_a_childs_bad_settings_before_starting_any(capsys):
     assert launcher.run_stack(ServeSettings(preset="debug", worker_metrics_port=65535)) == 2
     assert "WorkerSettings.metrics_port: expected 0..65535" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("dtype, expected", [("fp32", "float32"), ("bf16", "bfloat16"), ("fp16", "float16")])
+def test_worker_dtype_is_what_its_stages_compute_in(dtype, expected):
+    """--dtype reaches the model: the IDM's layers run in it (Policy.autocast_dtype), the actions
+    it returns stay float32, and fp32 means no autocast at all."""
+    import torch
+
+    policy = worker_mod.load_policy(WorkerSettings(kind="idm", preset="debug", dtype=dtype))
+    assert policy.autocast_dtype == (None if dtype == "fp32" else getattr(torch, expected))
+    seen = []
+    linear = next(m for m in policy.idm.modules() if isinstance(m, torch.nn.Linear))
+    hook = linear.register_forward_hook(lambda mod, args, out: seen.append(out.dtype))
+    c = policy.cfg
+    lat = torch.zeros(1, c.svp.views, 1, c.idm.tokens_per_frame, c.idm.latent_channels)
+    dense, _ = policy.inverse_dynamics(lat, lat.expand(-1, -1, c.svp.frames - c.svp.cond_frames, -1, -1),
+                                       torch.zeros(1, c.idm.action_dim), [c.embodiments[0]])
+    hook.remove()
+    assert seen and set(seen) == {getattr(torch, expected)} and dense.dtype == torch.float32

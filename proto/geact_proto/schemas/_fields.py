@@ -1,4 +1,5 @@
-"""Field checks used by more than one message (protocol, instruction, proprio state, timings, seed)."""
+"""Field checks used by more than one message (protocol, instruction, proprio state, camera frames,
+timings, seed)."""
 
 from __future__ import annotations
 
@@ -6,9 +7,10 @@ from typing import Any, Mapping, Union
 
 import numpy as np
 
-from geact_proto.constants import MAX_ACTION_DIM, MAX_INSTRUCTION_CHARS, PROTOCOL_VERSION
+from geact_proto.constants import IMAGE_SIZE, MAX_ACTION_DIM, MAX_IMAGE_SIDE, MAX_INSTRUCTION_CHARS, PROTOCOL_VERSION
 from geact_proto.embodiments import Embodiment
 from geact_proto.errors import ErrorCode, ValidationFailure
+from geact_proto.images import letterbox
 from geact_proto.schemas._arrays import (
     describe,
     float32_array,
@@ -19,6 +21,8 @@ from geact_proto.schemas._arrays import (
 
 INSTRUCTION_EXPECTED = f"a non-empty instruction of at most {MAX_INSTRUCTION_CHARS} characters"
 SEED_MAX = 2**64 - 1  # torch.Generator.manual_seed accepts [0, 2**64)
+FRAME_EXPECTED = (f"uint8 array of shape (H, W, 3), 1 <= H, W <= {MAX_IMAGE_SIDE} "
+                  f"(letterboxed to {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]})")
 
 
 def check_protocol(v: Any, field: str = "protocol") -> str:
@@ -55,6 +59,16 @@ def coerce_state(v: Any, field: str = "state") -> np.ndarray:
 def check_state_dof(state: np.ndarray, emb: Embodiment, field: str = "state") -> None:
     if state.shape != (emb.dof,):
         raise ValidationFailure(field, f"{emb.dof} floats for {emb.name}", f"{state.shape[0]} floats")
+
+
+def check_camera_frame(v: Any, field: str) -> np.ndarray:
+    """A camera frame as a robot sends it, any size up to MAX_IMAGE_SIDE -> uint8 [256, 384, 3],
+    letterboxed (geact_proto/images.py: the policy training uses too)."""
+    ok = (isinstance(v, np.ndarray) and v.dtype == np.uint8 and v.ndim == 3 and v.shape[2] == 3
+          and 1 <= v.shape[0] <= MAX_IMAGE_SIDE and 1 <= v.shape[1] <= MAX_IMAGE_SIDE)
+    if not ok:
+        raise ValidationFailure(field, FRAME_EXPECTED, describe(v))
+    return letterbox(v)
 
 
 def check_timings(v: Any, field: str = "timing_ms", *, require_total: bool) -> dict[str, float]:

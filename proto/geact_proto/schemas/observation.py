@@ -1,8 +1,10 @@
 """What a robot sends per re-plan: all views, proprio and the instruction (docs/design.md section 1).
 
 This is the one message that crosses the trust boundary (robot -> gateway), so it is checked
-completely at construction: a wrong view set or image size would otherwise surface deep inside
-a worker as a shape error with no field name.
+completely at construction: a wrong view set or image would otherwise surface deep inside a
+worker as a shape error with no field name. A camera frame may be any size up to MAX_IMAGE_SIDE:
+it is letterboxed to 256x384 here (geact_proto/images.py), the policy training uses, so every path
+that builds an Observation (POST /act, Zenoh, openpi, a robot's own client) feeds the model alike.
 """
 
 from __future__ import annotations
@@ -12,27 +14,24 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import model_validator
 
-from geact_proto.constants import IMAGE_SIZE
 from geact_proto.embodiments import Embodiment, get_embodiment
 from geact_proto.errors import ValidationFailure
-from geact_proto.schemas._arrays import describe, require_array
+from geact_proto.schemas._arrays import describe
 from geact_proto.schemas._base import WireModel
-from geact_proto.schemas._fields import check_state_dof
+from geact_proto.schemas._fields import check_camera_frame, check_state_dof
 from geact_proto.schemas._types import EmbodimentName, Instruction, RobotId, State, checked
-
-IMAGE_SHAPE = (*IMAGE_SIZE, 3)
 
 
 def _check_images(v: Any, field: str) -> dict[str, np.ndarray]:
     if not isinstance(v, dict) or not all(isinstance(k, str) for k in v):
         raise ValidationFailure(field, "a map of view name to uint8 image", describe(v))
-    return {k: require_array(img, f"{field}.{k}", kind="uint8", pattern=IMAGE_SHAPE) for k, img in v.items()}
+    return {k: check_camera_frame(img, f"{field}.{k}") for k, img in v.items()}
 
 
 class Observation(WireModel):
     embodiment: EmbodimentName
     instruction: Instruction
-    # view -> uint8 [256, 384, 3], reordered to the embodiment's slots
+    # view -> uint8 [256, 384, 3] (sent as any H x W, letterboxed), reordered to the embodiment's slots
     images: Annotated[dict[str, np.ndarray], checked(_check_images)]
     state: State  # float32 [dof], unpadded
     robot_id: RobotId = "default"
