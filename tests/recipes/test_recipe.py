@@ -9,7 +9,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -19,7 +18,7 @@ from safetensors.torch import load_file
 from recipes.config import PICK_TASKS, RECIPES, PhaseRun
 from recipes.run import STEPS
 from robot_client.seeds import RECORD_SEED_BASE
-from tests.fixtures.network import popen
+from tests.fixtures.network import popen, wait_for
 
 
 def _recipe(out: Path, *extra: str) -> subprocess.Popen:
@@ -33,10 +32,11 @@ def finished(tmp_path_factory):
     """Run the debug recipe, SIGTERM it once the coae run has started, then --resume it to the end."""
     out = tmp_path_factory.mktemp("recipe") / "run"
     first = _recipe(out)
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and not (out / "logs" / "coae.log").is_file():
-        time.sleep(0.5)
-    time.sleep(2.0)
+    # The coae trainer opens its log.jsonl as it starts training (and takes SIGTERM as "finish the
+    # step, checkpoint"); a fixed sleep after it was spawned raced its start. The deadline only
+    # catches a recording that never ends; a recipe that exits first fails the test below.
+    wait_for(lambda: (out / "coae" / "log.jsonl").is_file() or first.poll() is not None, 900,
+             "the coae run to start", 0.2)
     first.send_signal(signal.SIGTERM)
     text_first = first.communicate(timeout=900)[0]
     second = _recipe(out, "--resume")
@@ -89,10 +89,13 @@ def test_finished_run_needs_resume_and_then_does_nothing(finished):
     again = _recipe(out)
     text = again.communicate(timeout=120)[0]
     assert again.returncode == 1 and "--resume" in text
-    t0 = time.monotonic()
+    before = json.loads((out / "recipe.json").read_text())["done"]
     noop = _recipe(out, "--resume")
-    assert noop.communicate(timeout=120)[0] and noop.returncode == 0
-    assert time.monotonic() - t0 < 60
+    text = noop.communicate(timeout=120)[0]  # 120 s: a hang, not a slow start
+    assert text and noop.returncode == 0
+    # Nothing was done again: no step started, each kept its first finish.
+    assert not [s for s in STEPS if f"[recipe] {s} ..." in text], text
+    assert json.loads((out / "recipe.json").read_text())["done"] == before
 
 
 def test_init_continues_a_checkpoint_with_its_coae_frozen(finished, tmp_path):
@@ -167,7 +170,5 @@ def test_a_killed_recipe_takes_its_children_with_it(tmp_path):
     assert Path(f"/proc/{child}").exists()
     parent.kill()
     parent.wait(10)
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and Path(f"/proc/{child}").exists():
-        time.sleep(0.1)
-    assert not Path(f"/proc/{child}").exists(), "the recipe's child outlived it"
+    # The kernel signals the child as the parent dies: 60 s only catches a child that lives on.
+    wait_for(lambda: not Path(f"/proc/{child}").exists(), 60, "the recipe's child to die with it")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 
+import httpx
 import numpy as np
 import pytest
 
@@ -54,8 +55,9 @@ def test_server_down_retries_the_connection_then_says_so(dead_url):
     t = time.perf_counter()
     with pytest.raises(ServerUnreachable, match=r"3 connection attempt\(s\).*is the gateway running") as ei:
         c.act(_obs())
-    # httpx's transport sleeps 0 s then 0.5 s between the three refused attempts.
-    assert 0.5 <= time.perf_counter() - t < 3.0
+    # httpx's transport sleeps 0 s then 0.5 s between the three refused attempts: a lower bound
+    # only (load makes it later, never earlier), the attempts themselves are counted in the message.
+    assert time.perf_counter() - t >= 0.5
     assert dead_url in str(ei.value) and isinstance(ei.value, ProtocolError)
     assert ei.value.envelope.code == StageUnavailable.code
     assert ei.value.sent is False  # refused: nothing reached a server, a retry cannot act twice
@@ -64,13 +66,14 @@ def test_server_down_retries_the_connection_then_says_so(dead_url):
 def test_slow_server_times_out_once_not_retried(standin):
     """A server that accepted the request and is slow costs one timeout, never (retries + 1):
     the control loop, not the client, decides to ask again (with a fresh observation)."""
-    with HttpPolicyClient(standin("slow", delay=3.0), timeout=0.5, retries=3) as c:
-        t = time.perf_counter()
+    url = standin("slow", delay=30.0)  # a reply only a client without its 0.5 s timeout would wait for
+    with HttpPolicyClient(url, timeout=0.5, retries=3) as c:
         with pytest.raises(ServerUnreachable, match="timed out.*not retried") as ei:
             c.act(_obs())
-        assert time.perf_counter() - t < 1.5  # 4 x 0.5 s (+ backoff) if read timeouts were retried
         assert ei.value.envelope.code == StageTimeout.code
         assert ei.value.sent is True and ei.value.__cause__ is not None  # it may have been served
+    # The server counts each POST /act as it arrives: one, where a retried read timeout makes four.
+    assert httpx.get(f"{url}/requests", timeout=10).json() == {"act": 1}
 
 
 def test_client_arguments_are_checked():

@@ -9,6 +9,7 @@ import av
 import numpy as np
 from typer.testing import CliRunner
 
+from geact_proto import ActionChunk
 from geact_proto.client import HttpPolicyClient
 
 from robot_client.cli import app
@@ -20,31 +21,86 @@ from robot_client.sim.robot import HOME
 from robot_client.tasks import get_task
 
 
+class Served(RemotePolicy):
+    """RemotePolicy that keeps what it was served: (the observation's state, the chunk)."""
+
+    def __init__(self, client):
+        super().__init__(client)
+        self.chunks: list[tuple[np.ndarray, ActionChunk]] = []
+
+    def act(self, obs):
+        chunk = super().act(obs)
+        self.chunks.append((obs.state, chunk))
+        return chunk
+
+
 def _loop(url: str, cfg: LoopConfig = LoopConfig(), steps: int = 70, retries: int = 0):
+    """-> (result, env, the chunks served, the state before each step and after the last, the
+    target each step commanded)."""
     ep = get_task("pick-red-cube-left").episode(0)
     env = SimEnv(ep.scene)
     client = HttpPolicyClient(url, timeout=2, retries=retries, robot_id="sim")
-    loop = SimLoop(env, RemotePolicy(client), lambda _: ep.goal, cfg)
+    policy = Served(client)
+    states, targets = [env.state()], []
+
+    def hook(e, _):
+        targets.append(e.last_action.copy())
+        states.append(e.state())
+
+    loop = SimLoop(env, policy, lambda _: ep.goal, cfg, hook=hook)
     try:
         res = loop.run(ep, max_steps=steps)
     finally:
         loop.close()
         client.close()
-    return res, env
+    return res, env, policy.chunks, states, targets
 
 
-def test_remote_loop_sync_and_async(standin):
-    url = standin("ok")
-    for cfg in (LoopConfig(), LoopConfig(async_mode=True)):
-        res, env = _loop(url, cfg)
-        assert res.calls >= 2 and res.rejected_chunks == 0 and res.failed_calls == 0
+def _executed(env, chunks, states, targets) -> list[tuple[int, int]]:
+    """For each step, (which served chunk, which row) it commanded. A chunk's row 0 is due at the
+    step whose state its observation carried; a target that is no served row (clamped to the joint
+    limits, as SimEnv.step does: a gripper's state can read a hair past open) fails the test."""
+    step0 = [next(s for s, x in enumerate(states) if np.array_equal(x, state)) for state, _ in chunks]
+    out = []
+    for t, target in enumerate(targets):
+        hits = [(k, t - s) for k, ((_, c), s) in enumerate(zip(chunks, step0)) if 0 <= t - s < len(c.actions)
+                and np.allclose(target, env.robot.clamp(c.actions[t - s]), atol=1e-5)]
+        assert hits, f"step {t} commanded {target}: no served chunk's row"
+        out.append(hits[-1])
+    return out
+
+
+def _followed(env, targets) -> bool:
+    """The arm went where it was told: the ramp turned the left waist up and the right one down
+    (~0.01 rad a step), and both ended near their last target."""
+    q = env.state()
+    near = np.abs(q[[0, 7]] - targets[-1][[0, 7]]).max() < 0.05
+    return near and q[0] - HOME[0] > 0.3 and q[7] - HOME[7] < -0.3
+
+
+def test_remote_loop_sync_executes_the_served_chunks(standin):
+    url = standin("ramp")  # every row differs from the state and from every other row
+    for execute_n in (None, 13):  # the chunk's own execute_n (30), then the loop's
+        res, env, chunks, states, targets = _loop(url, LoopConfig(execute_n=execute_n))
+        n = execute_n or chunks[0][1].execute_n
+        assert res.calls == len(chunks) == -(-70 // n) and res.rejected_chunks == res.failed_calls == 0
         assert len(res.latencies_ms) == res.calls
-        # The stand-in holds the current joints, so the robot stays at home.
-        np.testing.assert_allclose(env.state()[:6], HOME[:6], atol=0.02)
+        # Step t ran row t % n of chunk t // n: rows 0..n-1 of each chunk, in order, then a re-plan.
+        assert _executed(env, chunks, states, targets) == [(t // n, t % n) for t in range(70)]
+        assert _followed(env, targets), env.state()
+
+
+def test_remote_loop_async_executes_the_served_chunks(standin):
+    # blend_n=0: every step's target is one served row (blending has its test in test_loop.py).
+    res, env, chunks, states, targets = _loop(standin("ramp"), LoopConfig(async_mode=True, blend_n=0))
+    assert res.calls == len(chunks) >= 2 and res.rejected_chunks == res.failed_calls == 0
+    used = [k for k, _ in _executed(env, chunks, states, targets)]
+    assert used == sorted(used) and len(set(used)) >= 2  # a later chunk took over, never an older one
+    assert _followed(env, targets), env.state()
 
 
 def test_wrong_shape_chunk_is_never_applied(standin):
-    res, env = _loop(standin("wrong-shape"), LoopConfig(max_failures=3, hold_steps=5))
+    res, env, *_ = _loop(standin("wrong-shape"), LoopConfig(max_failures=3, hold_steps=5))
     assert res.rejected_chunks >= 3 and res.calls >= 3
     assert res.error and "in a row" in res.error
     assert any("aloha" in m for m in res.extra["messages"])
@@ -53,7 +109,7 @@ def test_wrong_shape_chunk_is_never_applied(standin):
 
 
 def test_dead_server_holds_position(dead_url):
-    res, env = _loop(dead_url, LoopConfig(max_failures=2, hold_steps=4))
+    res, env, *_ = _loop(dead_url, LoopConfig(max_failures=2, hold_steps=4))
     assert res.failed_calls == 2 and res.calls == 0
     assert "is the gateway running" in res.error
     assert env.steps == 4  # held for hold_steps between the two failed calls, then gave up

@@ -15,6 +15,7 @@ from geact_proto import ActionChunk, Observation
 from geact_proto.zconfig import ZenohSettings
 
 from services.gateway import GatewaySettings, create_app
+from services.gateway.console import store as store_module
 from services.gateway.console.routes import COOKIE, cookie_value
 from services.gateway.console.store import ConsoleStore, waterfall
 from services.launcher import free_port
@@ -62,18 +63,41 @@ def test_record_keeps_references_and_encodes_lazily():
     assert store.image("r1", e.seq, "future", "top", 6) is None and store.image("r1", e.seq, "view", "front") is None
 
 
-def test_record_is_cheap():
-    """The request pays references and one sample; 18 predicted frames change nothing."""
-    store = ConsoleStore()
+def test_record_is_cheap(monkeypatch):
+    """The request pays references and one sample; 18 predicted frames change nothing. Checked by
+    what record does, not how long it takes (that is a benchmark's, on a quiet machine): it never
+    encodes, copies no image, and keeps one bounded sample per call."""
+    def no_encoding(*_):
+        raise AssertionError("record encoded an image on the request path")
+
+    monkeypatch.setattr(store_module, "_jpeg", no_encoding)
+    store = ConsoleStore(max_samples=50)
     obs, chunk, future = _obs(), _chunk(), _future()
-    t0 = time.perf_counter()
     for _ in range(200):
         store.record(obs, chunk, future, TIMING)
-    per_call_ms = (time.perf_counter() - t0) / 200 * 1e3
-    assert per_call_ms < 2.0, per_call_ms  # ~0.01 ms idle; generous for a loaded 2-core machine
+    e = store.entry("r1")
+    assert e.jpeg == {} and e.future is future and e.actions is chunk.actions
+    assert all(e.views[v] is obs.images[v] for v in VIEWS)
+    assert store.stats("r1")["n"] == 50  # the samples stay bounded however many requests come
 
 
-def test_store_bounds_robots_and_window():
+class Clock:
+    """The store's clock, moved by the test: a window that slides only when told to."""
+
+    def __init__(self):
+        self.now = 1000.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    @staticmethod
+    def time() -> float:
+        return time.time()
+
+
+def test_store_bounds_robots_and_window(monkeypatch):
+    clock = Clock()
+    monkeypatch.setattr(store_module, "time", clock)  # a stall of this process cannot slide the window
     store = ConsoleStore(max_robots=3, window_s=0.3, max_samples=5)
     for i in range(5):
         store.record(_obs(f"r{i}"), _chunk(f"r{i}"), None, TIMING)
@@ -83,7 +107,9 @@ def test_store_bounds_robots_and_window():
     for _ in range(10):
         store.record(_obs("r2"), _chunk("r2"), None, TIMING)
     assert store.stats("r2")["n"] == 5  # max_samples
-    time.sleep(0.35)
+    clock.now += 0.29
+    assert store.stats("r2")["n"] == 5  # still inside the window
+    clock.now += 0.02
     assert store.stats("r2")["n"] == 0  # the window slid past every sample
     store.record(_obs("r2"), _chunk("r2"), None, dict(TIMING, total=100.0))
     assert store.stats("r2")["stages"]["total"] == {"p50": 100.0, "p90": 100.0, "n": 1}

@@ -5,18 +5,19 @@ a real stack: `serve --preset debug` as OS processes on free loopback ports, wit
 The page loads, shows the robot's three views, the imagined frames and a plot after the first
 request, and updates on the next one without a reload; an accessibility pass (axe-core's WCAG
 rules: alt text, labels, contrast) and a narrow (375 px) layout follow. Screenshots are written to
-$GEACT_TEST_ARTIFACTS (default out/test-artifacts/); GEACT_UPDATE_DOCS=1 also copies the wide one
+$GEACT_TEST_ARTIFACTS (default $TMPDIR/geact-test-artifacts/); GEACT_UPDATE_DOCS=1 also copies the wide one
 to docs/console.png. Skips, saying why, where chromium, chromedriver or selenium are missing
 (`make sysdeps` installs the first two with apt, the `test` extra the last)."""
 
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
 import sys
-import time
+import tempfile
 from pathlib import Path
 
 import httpx
@@ -28,6 +29,7 @@ from tests.fixtures.network import endpoint, kill_group, popen, wait_for
 ROOT = Path(__file__).resolve().parents[2]
 TOKEN = "browser-test-token"
 ROBOT = "sim"  # robot_client's robot id
+REPLACED_FRAME = re.compile(r"/console/frames/\S+ - Failed to load resource: .*status of 404")
 CHROMIUM = next((p for p in map(shutil.which, ("chromium", "chromium-browser", "google-chrome")) if p), None)
 CHROMEDRIVER = shutil.which("chromedriver")
 try:
@@ -46,7 +48,8 @@ pytestmark = [
 
 
 def artifacts() -> Path:
-    out = Path(os.environ.get("GEACT_TEST_ARTIFACTS", ROOT / "out" / "test-artifacts"))
+    # a temporary folder unless asked for one: tests write nothing into the repository
+    out = Path(os.environ.get("GEACT_TEST_ARTIFACTS", Path(tempfile.gettempdir()) / "geact-test-artifacts"))
     out.mkdir(parents=True, exist_ok=True)
     return out
 
@@ -132,6 +135,10 @@ return {svg_text: [...document.querySelectorAll('svg.joint text')].map(t => rati
 """
 
 
+QUIET = ("return document.body.dataset.state === 'live' && document.readyState === 'complete' "
+         "&& [...document.images].every(i => i.complete)")
+
+
 def _robot(driver) -> dict | None:
     return js(driver, ROBOT_STATE, ROBOT)
 
@@ -148,7 +155,8 @@ def _screenshot(driver, path: Path, width: int, mobile: bool = False) -> None:
     driver.execute_cdp_cmd("Emulation.setDeviceMetricsOverride", dict(metrics, height=800))
     height = js(driver, "return document.documentElement.scrollHeight")
     driver.execute_cdp_cmd("Emulation.setDeviceMetricsOverride", dict(metrics, height=min(height, 5000)))
-    time.sleep(0.3)
+    # The new size is laid out and painted by the second animation frame (no fixed sleep).
+    driver.execute_async_script("requestAnimationFrame(() => requestAnimationFrame(arguments[0]))")
     try:
         driver.save_screenshot(str(path))
     finally:
@@ -170,12 +178,13 @@ def test_console_follows_a_running_simulation(stack, browser):
     assert all(n >= 1 for _, n in workers), workers
     js(browser, "window.__sameDocument = true;")  # survives only if the page never reloads
 
-    # Paced at 30 Hz as a robot is (--async): unpaced, the debug preset's 8 calls can all be over before
-    # the page has loaded one request's frames, and then no "next request" ever comes. Two episodes
-    # give 16 requests over ~16 s; the finally kills what is left.
+    # Paced at 30 Hz as a robot is (--async), and for as long as the test needs it (the finally stops
+    # it): a robot that stops after a fixed number of calls can be done before the page has loaded
+    # one request's frames, and then no "next request" ever comes (it failed so on a fresh clone
+    # unpaced, and could paced on a loaded machine).
     sim = popen(
         [sys.executable, "-m", "robot_client", "simulate", "--task", "pick-red-cube-left", "--policy", "remote",
-         "--server", url, "--future", "--timeout", "60", "--async", "--episodes", "2"],
+         "--server", url, "--future", "--timeout", "60", "--async", "--episodes", "1000"],
         cwd=ROOT, env=stack["env"], start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         wait_for(lambda: _loaded(_robot(browser)), 180, "the first request's views, futures and plot", 0.25)
@@ -197,8 +206,12 @@ def test_console_follows_a_running_simulation(stack, browser):
         kill_group(sim)
     if os.environ.get("GEACT_UPDATE_DOCS") == "1":
         shutil.copyfile(artifacts() / "console.png", ROOT / "docs" / "console.png")
-    # SEVERE entries are script errors and failed loads; the one 401 is the first, refused page.
-    errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE" and "401" not in e["message"]]
+    # SEVERE entries are script errors and failed loads; the one 401 is the first, refused page. A
+    # 404 on a frame is a request replaced twice before the page fetched it (the store keeps the
+    # latest and the one before, services/gateway/console/store.py): the page shows the newer one,
+    # whose frames _loaded saw load. A page that lags on a loaded machine meets it; nothing else may fail.
+    errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE" and "401" not in e["message"]
+              and not REPLACED_FRAME.search(e["message"])]
     assert not errors, errors
 
 
@@ -257,15 +270,18 @@ def test_console_narrow_window(stack, browser):
 def test_sigterm_with_a_console_open(stack, browser):
     """An open event stream does not hold the gateway's shutdown: on the launcher's SIGTERM the
     gateway ends the stream at once instead of waiting for the browser to hang up."""
-    browser.get(f"{stack['url']}/console")
-    wait_for(lambda: js(browser, "return document.body.dataset.state") == "live", 30, "the event stream")
+    browser.get(f"{stack['url']}/console?token={TOKEN}")  # the cookie, should this test run alone
+    # Live, and no frame still loading: the event stream is then the page's only open response.
+    # SIGTERM while frames loaded raced them (uvicorn rightly waits on a frame being served, and says so).
+    wait_for(lambda: js(browser, QUIET), 60, "the event stream, and every frame loaded")
     launcher = stack["launcher"]
-    t0 = time.monotonic()
     launcher.send_signal(signal.SIGTERM)
-    assert launcher.wait(30) == 0
-    elapsed = time.monotonic() - t0
+    # The gateway has a 5 s grace before the launcher kills it: 60 s only catches a launcher that hangs.
+    assert launcher.wait(60) == 0
     log = stack["log"].read_text()
     # The stream ended with the signal: uvicorn never waited on it (it says so when it does).
     assert "Waiting for connections to close" not in log, log[-2000:]
     assert "timeout graceful shutdown exceeded" not in log, log[-2000:]
-    assert elapsed < 30, elapsed
+    assert "did not stop" not in log, log[-2000:]  # the launcher's SIGKILL after the grace
+    # And the page saw its stream end (EventSource's error), not a connection cut by a kill only.
+    wait_for(lambda: js(browser, "return document.body.dataset.state") != "live", 30, "the page to see the stream end")

@@ -25,6 +25,7 @@ from tests.fixtures.network import endpoint, kill_group, popen, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 STAGE_TIMEOUT = 3.0
+HANG_S = 60.0  # deadlines that only a hang reaches
 MSGPACK = {"content-type": "application/msgpack", "accept": "application/msgpack"}
 
 
@@ -45,6 +46,18 @@ def _spawn(args: list[str]) -> subprocess.Popen:
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
+def _recv(sub, within_s: float, required: bool = True) -> bytes | None:
+    """The next sample's payload on `sub`, or None (or a failure, when `required`) after `within_s`."""
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        sample = sub.handler.try_recv()
+        if sample is not None:
+            return sample.payload.to_bytes()
+        time.sleep(0.01)
+    assert not required, f"nothing arrived on {sub.key_expr} within {within_s} s"
+    return None
+
+
 # Not marked `slow` on purpose: the issue wants this real multi-process run in every test run
 # (~60 s on 2 idle cores, most of it four processes importing torch at once).
 def test_serve_end_to_end(tmp_path):
@@ -55,7 +68,8 @@ def test_serve_end_to_end(tmp_path):
     child_pids: list[int] = []
     try:
         launcher = _spawn(["serve", "--preset", "debug", "--http-port", str(http_port), "--zenoh-listen", ep,
-                           "--stage-timeout", str(STAGE_TIMEOUT), "--state-file", str(state)])
+                           "--stage-timeout", str(STAGE_TIMEOUT), "--state-file", str(state),
+                           "--keep-going"])  # this test replaces the idm worker it kills, as a supervisor would
         procs.append(launcher)
         wait_for(lambda: httpx.get(f"{url}/readyz", timeout=1).status_code == 200, 150, "the stack to be ready", 0.5)
         children = {c["name"]: c["pid"] for c in json.loads(state.read_text())["children"]}
@@ -76,47 +90,58 @@ def test_serve_end_to_end(tmp_path):
         # Zenoh: the chunk of a POST is published; an observation put yields a chunk.
         with open_session(ZenohSettings(connect=(ep,))) as robot:
             sub = robot.declare_subscriber(action_key("e2e"), zenoh.handlers.FifoChannel(16))
-            time.sleep(0.5)
-            r = httpx.post(f"{url}/act", json=json_body(robot_id="e2e"), timeout=30)
-            assert ActionChunk.unpackb(sub.handler.recv().payload.to_bytes()).chunk_id == r.json()["chunk_id"]
+            # Subscriptions propagate asynchronously: a chunk published before the gateway knows ours
+            # reaches nobody (a fixed sleep raced it). So POST until one arrives: one of those POSTs'.
+            posted, got = set(), None
+            deadline = time.monotonic() + HANG_S
+            while got is None and time.monotonic() < deadline:
+                posted.add(httpx.post(f"{url}/act", json=json_body(robot_id="e2e"), timeout=30).json()["chunk_id"])
+                got = _recv(sub, 2.0, required=False)
+            assert got is not None, f"no chunk on {action_key('e2e')} after {len(posted)} POSTs"
+            assert ActionChunk.unpackb(got).chunk_id in posted
+            while sub.handler.try_recv() is not None:  # chunks of the other POSTs
+                pass
             obs = Observation(embodiment="aloha", instruction="open the drawer", state=np.zeros(14, np.float32),
                               images={v: frame(i) for i, v in enumerate(("top", "left_wrist", "right_wrist"))})
-            robot.put(observation_key("e2e"), obs.packb())
-            assert ActionChunk.unpackb(sub.handler.recv().payload.to_bytes()).robot_id == "e2e"
+            pub = robot.declare_publisher(observation_key("e2e"))
+            # A put before we know of the gateway's subscriber is dropped (ZenohPolicyClient checks the same).
+            wait_for(lambda: pub.matching_status.matching, HANG_S, "the gateway's observation subscriber", 0.01)
+            pub.put(obs.packb())
+            assert ActionChunk.unpackb(_recv(sub, HANG_S)).robot_id == "e2e"
+            pub.undeclare()
             sub.undeclare()
 
-        # A dead worker: 503 naming the stage within its timeout + 1 s.
+        # A dead worker: 503 naming the stage, whether the gateway has seen its token go yet (no live
+        # worker) or not (the query fails, or its stage timeout fires). The client's 30 s is a hang.
         os.kill(children["idm-0"], signal.SIGKILL)
-        time.sleep(0.2)
-        t0 = time.monotonic()
         r = httpx.post(f"{url}/act", json=json_body(), timeout=30)
         assert r.status_code == 503 and r.json()["error"]["stage"] == "idm", r.text
-        assert time.monotonic() - t0 < STAGE_TIMEOUT + 1
-        assert "idm" in httpx.get(f"{url}/readyz").json()["missing"]
+        wait_for(lambda: "idm" in httpx.get(f"{url}/readyz").json()["missing"], HANG_S, "readyz to miss idm")
 
         # It comes back: served again, nothing else restarted.
         idm = _spawn(["worker", "idm", "--connect", ep, "--preset", "debug"])
         procs.append(idm)
-        wait_for(lambda: httpx.get(f"{url}/readyz", timeout=1).status_code == 200, 60, "idm back", 0.25)
+        # One process importing torch: ~5 s idle, far more on a loaded machine; 120 s is a hang.
+        wait_for(lambda: httpx.get(f"{url}/readyz", timeout=1).status_code == 200, 120, "idm back", 0.25)
         assert httpx.post(f"{url}/act", json=json_body(), timeout=30).status_code == 200
 
-        # A stalled worker (SIGSTOP keeps its connection and token): 503 within timeout + 1 s.
+        # A stalled worker (SIGSTOP keeps its connection and token): the 3 s stage timeout fires, a
+        # 503 "timeout" naming the stage; without it the client's 30 s would run out first.
         os.kill(idm.pid, signal.SIGSTOP)
-        t0 = time.monotonic()
         r = httpx.post(f"{url}/act", json=json_body(), timeout=30)
-        elapsed = time.monotonic() - t0
         assert r.status_code == 503 and r.json()["error"]["stage"] == "idm", r.text
-        assert elapsed < STAGE_TIMEOUT + 1, elapsed
+        assert r.json()["error"]["code"] == "timeout", r.text
         os.kill(idm.pid, signal.SIGCONT)
         assert httpx.post(f"{url}/act", json=json_body(), timeout=30).status_code == 200
 
-        # SIGTERM on the launcher stops every child it started.
+        # SIGTERM on the launcher stops every child it started (each has a 5 s grace, then SIGKILL:
+        # the waits below only catch a launcher or worker that never exits).
         launcher.send_signal(signal.SIGTERM)
-        assert launcher.wait(20) == 0
+        assert launcher.wait(HANG_S) == 0
         left = [pid for pid in child_pids if _alive(pid)]
         assert not left, f"children still running after SIGTERM: {left}"
         idm.send_signal(signal.SIGTERM)
-        assert idm.wait(15) == 0  # a worker alone also exits cleanly on SIGTERM
+        assert idm.wait(HANG_S) == 0  # a worker alone also exits cleanly on SIGTERM
     finally:
         for p in procs:
             kill_group(p)

@@ -7,7 +7,6 @@ gets past it shows the no-worker path (503 naming a stage, at once).
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -43,7 +42,7 @@ def _images(**over):
 JSON_CASES = [
     ("missing view", json_body(images=_images(right_wrist=None)), "images.right_wrist", "missing"),
     ("extra view", json_body(images=_images(front=b64(frame(9)))), "images.front", "extra view"),
-    ("wrong image size", json_body(images=_images(top=b64(frame(1, (128, 128, 3))))), "images.top", "128x128"),
+    ("oversized image", json_body(images=_images(top=b64(frame(1, (2049, 4, 3))))), "images.top", "2049x4"),
     ("undecodable JPEG", json_body(images=_images(top=b64(frame(1), "JPEG")[:300])), "images.top", "do not decode"),
     ("not base64", json_body(images=_images(top="???")), "images.top", "base64"),
     ("NaN state", None, "state[3]", "nan"),
@@ -79,9 +78,11 @@ MSGPACK_CASES = [
      "images.top", "float32"),
     ("wrong array size", msgpack_doc(images={**msgpack_doc()["images"], "top": np.zeros((256, 384), np.uint8)}),
      "images.top", "(256, 384)"),
-    ("jpeg bytes wrong size",
-     msgpack_doc(images={**msgpack_doc()["images"], "top": encoded(frame(2, (64, 64, 3)), "JPEG")}),
-     "images.top", "64x64"),
+    ("oversized jpeg bytes",
+     msgpack_doc(images={**msgpack_doc()["images"], "top": encoded(frame(2, (8, 2100, 3)), "JPEG")}),
+     "images.top", "8x2100"),
+    ("oversized array", msgpack_doc(images={**msgpack_doc()["images"], "top": np.zeros((2049, 2, 3), np.uint8)}),
+     "images.top", "(2049, 2, 3)"),
     ("garbage bytes", msgpack_doc(images={**msgpack_doc()["images"], "top": b"\x00" * 99}), "images.top", "99 bytes"),
     ("inf state", msgpack_doc(state=np.array([np.inf] + [0.0] * 13, np.float32)), "state[0]", "inf"),
     ("g1 state for aloha", msgpack_doc(state=np.zeros(16, np.float32)), "state", "16 floats"),
@@ -117,11 +118,13 @@ def test_over_cap_is_413(client):
 
 
 def test_no_worker_is_503_naming_a_stage_at_once(client):
-    t0 = time.monotonic()
     r = client.post("/act", json=json_body())
-    assert r.status_code == 503 and time.monotonic() - t0 < 2.0
+    assert r.status_code == 503
     err = r.json()["error"]
-    assert err["code"] == "unavailable" and err["stage"] in ("grounding", "encode") and err["stage"] in err["message"]
+    # "At once" without a clock: a gateway that queried the stage and waited out its timeout (10 s)
+    # would answer "timeout"; "unavailable" with "no live worker" is the answer before any query.
+    assert err["code"] == "unavailable" and "no live worker" in err["message"]
+    assert err["stage"] in ("grounding", "encode") and err["stage"] in err["message"]
 
 
 def test_readyz_names_missing_stages_and_misc_endpoints(client):

@@ -17,8 +17,9 @@ import uvicorn
 from services.gateway import create_app
 from services.launcher import free_port
 from tests.fixtures.gateway import settings, stub_hops
+from tests.fixtures.network import wait_for
 
-BODY_TIMEOUT_S = 1.5
+BODY_TIMEOUT_S = 3.0
 
 
 @pytest.fixture(scope="module")
@@ -28,31 +29,32 @@ def server():
     srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on"))
     t = threading.Thread(target=srv.run, daemon=True)
     t.start()
-    deadline = time.monotonic() + 60
-    while not srv.started and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert srv.started, "uvicorn did not start"
+    wait_for(lambda: srv.started, 60, "uvicorn to start", 0.05)  # a server that never listens
     stub_hops(app)
     yield f"127.0.0.1:{port}"
     srv.should_exit = True
     t.join(10)
 
 
-def _trickle(addr: str, headers: str, stop_after_s: float, every_s: float = 0.2) -> tuple[bytes, float]:
-    """Send headers, then one body byte per `every_s` until the server answers or closes; return
-    (everything the server sent, seconds from the headers to the server closing)."""
+def _trickle(addr: str, headers: str, hang_s: float, opened: threading.Event,
+             every_s: float = 0.2) -> tuple[bytes, float]:
+    """Send headers, then one body byte per `every_s` until the server answers and closes; set
+    `opened` once the first byte is out; return (everything the server sent, seconds from the
+    headers to the server closing). A server that never closes fails here after `hang_s`."""
     host, port = addr.split(":")
-    with socket.create_connection((host, int(port)), timeout=stop_after_s + 5) as s:
+    with socket.create_connection((host, int(port)), timeout=hang_s) as s:
         s.sendall(headers.encode())
         t0 = time.monotonic()
         s.settimeout(every_s)
         got = b""
-        while time.monotonic() - t0 < stop_after_s:
+        while True:
+            assert time.monotonic() - t0 < hang_s, f"the server kept the slow body open for {hang_s} s"
             try:
                 part = s.recv(65536)
             except socket.timeout:
                 try:
                     s.sendall(b"{")
+                    opened.set()
                 except OSError:  # the server closed its side
                     break
                 continue
@@ -80,24 +82,32 @@ def test_slow_body_is_cut_off_with_408_naming_the_body(server, framing):
     else:  # one announced chunk of 100000 bytes, whose bytes then trickle in
         length = "Transfer-Encoding: chunked\r\n\r\n186a0\r\n"
     headers = f"POST /act HTTP/1.1\r\nHost: {server}\r\nContent-Type: application/json\r\n{length}"
-    served: list[int] = []
+    served, opened, closed = [], threading.Event(), threading.Event()
 
     def other_robot() -> None:  # meanwhile the gateway answers everyone else
-        time.sleep(0.3)
-        served.append(httpx.get(f"http://{server}/healthz", timeout=5).status_code)
+        if opened.wait(30):
+            served.append(httpx.get(f"http://{server}/healthz", timeout=30).status_code)
+            served.append("before the cut-off" if not closed.is_set() else "after it")
 
     t = threading.Thread(target=other_robot)
     t.start()
-    raw, closed_after = _trickle(server, headers, stop_after_s=BODY_TIMEOUT_S + 10)
-    t.join(10)
+    try:
+        raw, closed_after = _trickle(server, headers, hang_s=BODY_TIMEOUT_S + 30, opened=opened)
+    finally:
+        closed.set()
+        t.join(60)
     status, reply_headers, body = _reply(raw)
     assert status == 408, raw[:300]
     assert reply_headers.get("connection") == "close"
     err = body["error"]
     assert err["code"] == "request_timeout" and err["field"] == "body" and "body" in err["message"]
     assert f"{BODY_TIMEOUT_S:g} s" in err["expected"]
-    assert BODY_TIMEOUT_S - 0.1 <= closed_after < BODY_TIMEOUT_S + 2.0, closed_after
-    assert served == [200]
+    # Cut off by the body timeout, not at once: a lower bound only (load delays the cut, never
+    # hastens it); a server that never cuts off fails in _trickle.
+    assert closed_after >= BODY_TIMEOUT_S - 0.1, closed_after
+    # A healthz sent while the slow body was open was answered before the cut-off: the gateway's
+    # event loop did not wait on the slow client (the body timeout leaves it 3 s).
+    assert served == [200, "before the cut-off"], served
 
 
 @pytest.mark.timeout(60)

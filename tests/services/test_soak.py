@@ -6,6 +6,8 @@ the report's (`timing_violations`) and mean something only on an idle machine.""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from geact_proto.zconfig import SHM_POOL_BYTES
@@ -18,12 +20,17 @@ pytestmark = pytest.mark.timeout(360)
 
 
 @pytest.fixture(scope="module")
-def soak(tmp_path_factory):
+def soak_logs(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("soak-logs")
+
+
+@pytest.fixture(scope="module")
+def soak(soak_logs):
     s = SoakSettings(robots=2, minutes=0.5, transport="mixed", pool=4, seed=1,
                      chaos=ChaosSettings(first_after_s=4.0, every_s=10.0, pause_s=1.0, max_kills=1, seed=1,
                                          restart_timeout_s=60.0),
                      stack=StackSettings(preset="debug", stage_timeout_s=3.0, ready_timeout_s=120.0,
-                                         log_dir=str(tmp_path_factory.mktemp("soak-logs"))))
+                                         log_dir=str(soak_logs)))
     return run_soak(s)
 
 
@@ -47,16 +54,26 @@ def test_soak_with_a_chaos_kill_keeps_its_invariants(soak):
     # resident total, and a pool at most per process it has heard from.
     gw, procs = soak["rss_mb"]["gateway"], len(soak["rss_mb"])
     assert 0 < gw["shm_end"] <= gw["end"] and gw["shm_end"] < procs * (SHM_POOL_BYTES / 2**20 + 40), gw
-    assert not soak["violations"], soak["violations"]
+    assert not _invariants_broken(soak), soak["violations"]
 
 
-def test_sigterm_under_load_leaves_nothing_and_drops_nothing(soak):
+def _invariants_broken(soak) -> list[str]:
+    """The report's violations less its "late" lines: a child that took longer than its grace, as this
+    harness measured it, by polling from a process busy with two rendering robots. Whether a child
+    had to be killed is read from the launcher itself (test_sigterm_under_load_...)."""
+    return [v for v in soak["violations"] if "from its SIGTERM to exit" not in v]
+
+
+def test_sigterm_under_load_leaves_nothing_and_drops_nothing(soak, soak_logs):
     s = soak["shutdown"]
     assert s["launcher_rc"] == 0, s
-    assert not s["orphans"] and not s["late"], s  # every child gone within its grace period
+    assert not s["orphans"], s  # nothing of the tree is left
+    # Every child stopped on its own SIGTERM: the launcher SIGKILLs one after its grace, and says so.
+    launcher_log = (soak_logs / "launcher.log").read_text(errors="replace")
+    assert "did not stop in" not in launcher_log, launcher_log[-2000:]
     assert set(s["children_own_sigterm_to_exit_s"]) >= {"gateway", "grounding-0", "svp-0", "idm-0"} - {
         soak["chaos"][0]["victim"]}, s
     after = s["requests_after_sigterm"]
     assert after["dropped"] == 0 and after["other_error"] == 0, s  # answered, or refused with 503
     assert sum(after.values()) > 0, s  # the robots were still asking
-    assert soak["passed"], soak["violations"]
+    assert not _invariants_broken(soak), soak["violations"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -16,7 +17,9 @@ from services.gateway.images import decode_image, encode_png
 from services.launcher import free_port, parse_replicas
 from services.zrpc import query, replica_key
 from tests.fixtures.bodies import b64, encoded, frame
-from tests.fixtures.network import endpoint
+from tests.fixtures.network import endpoint, wait_for
+
+HANG_S = 60.0  # deadlines that only a hang reaches
 
 # --------------------------------------------------------------------------- zenoh config
 
@@ -41,20 +44,29 @@ def test_query_failure_modes_are_typed():
 
     ep = endpoint(free_port())
     with open_session(ZenohSettings(listen=(ep,))) as a, open_session(ZenohSettings(connect=(ep,))) as b:
-        t0 = time.monotonic()
+        # Zero replies raise StageUnavailable only before 90% of the timeout (services/zrpc.py), so
+        # with a 60 s timeout the type alone shows it answered at once instead of waiting it out.
         with pytest.raises(StageUnavailable, match="no live worker"):  # zero replies: nobody serves it
-            query(a, "geact/v1/stages/idm", b"x", timeout_s=2.0, stage="idm")
-        assert time.monotonic() - t0 < 1.0
+            query(a, "geact/v1/stages/idm", b"x", timeout_s=HANG_S, stage="idm")
         q = b.declare_queryable("geact/v1/stages/plan", zenoh.handlers.FifoChannel(8))
         held = []
         threading.Thread(target=lambda: held.append(q.handler.recv()), daemon=True).start()
-        time.sleep(0.3)
+        # `a` must know the queryable, or the query below gets zero replies (StageUnavailable).
+        querier = a.declare_querier("geact/v1/stages/plan")
+        wait_for(lambda: querier.matching_status.matching, HANG_S, "session a to see the plan queryable", 0.01)
+        querier.undeclare()
+        pool = ThreadPoolExecutor(1)
         t0 = time.monotonic()
-        with pytest.raises(StageTimeout) as e:  # a silent worker: timeout, naming the stage
-            query(a, "geact/v1/stages/plan", b"x", timeout_s=0.5, stage="plan")
-        assert e.value.envelope.stage == "plan" and 0.4 < time.monotonic() - t0 < 1.5
-        for h in held:
-            h.drop()
+        try:
+            with pytest.raises(StageTimeout) as e:  # a silent worker: timeout, naming the stage
+                # result(HANG_S) catches a query that never gives up on the silent worker.
+                pool.submit(query, a, "geact/v1/stages/plan", b"x", timeout_s=0.5, stage="plan").result(HANG_S)
+        finally:
+            for h in held:  # finalizes the query, should it still wait
+                h.drop()
+            pool.shutdown(wait=False)
+        # A lower bound only (load makes it later, never earlier): it did wait for the worker.
+        assert e.value.envelope.stage == "plan" and time.monotonic() - t0 >= 0.4
         q.undeclare()
     assert replica_key("idm", "w1") == "geact/v1/stages/idm/w1"
 
@@ -70,11 +82,12 @@ def test_zenoh_client_is_refused_at_once_without_a_gateway():
     obs = Observation(embodiment="aloha", instruction="stack the cups", state=np.zeros(14, np.float32),
                       images={v: frame(i) for i, v in enumerate(("top", "left_wrist", "right_wrist"))})
     with open_session(ZenohSettings(listen=(ep,))):  # a peer is there, but no gateway subscribes
-        with ZenohPolicyClient(ep, timeout=30.0, robot_id="lonely") as client:
-            t0 = time.monotonic()
+        with ZenohPolicyClient(ep, timeout=HANG_S, robot_id="lonely") as client:
+            # Waiting out the timeout would raise StageTimeout (or, sent, "left before answering"):
+            # "no gateway subscribes" with sent=False is the refusal before the put.
             with pytest.raises(ServerUnreachable, match="no gateway subscribes") as e:
                 client.act(obs)
-            assert time.monotonic() - t0 < 5.0 and e.value.sent is False and e.value.envelope.stage == "gateway"
+            assert e.value.sent is False and e.value.envelope.stage == "gateway"
 
 
 # --------------------------------------------------------------------------- batching
@@ -93,10 +106,15 @@ def test_batcher_groups_compatible_requests_fifo():
 
 
 def test_batcher_waits_for_followers():
-    b = Batcher(BatchSettings(max_batch=4, max_wait_ms=200))
+    # The longest hold the setting allows, and a batch that is full with one follower: next_batch
+    # returns as soon as the follower lands, so only a 1 s stall of this process could miss it.
+    b = Batcher(BatchSettings(max_batch=2, max_wait_ms=1000))
     b.put(Pending("plan", "x", 0, None))
-    threading.Timer(0.05, lambda: b.put(Pending("plan", "x", 1, None))).start()
-    assert [p.request for p in b.next_batch()] == [0, 1]
+    with ThreadPoolExecutor(1) as pool:
+        got = pool.submit(b.next_batch)
+        wait_for(lambda: len(b) == 0, HANG_S, "the batcher to take the first request", 0.001)
+        b.put(Pending("plan", "x", 1, None))  # a follower: it arrives while the first is held
+        assert [p.request for p in got.result(HANG_S)] == [0, 1]
 
 
 # --------------------------------------------------------------------------- images
@@ -118,7 +136,7 @@ def test_decode_base64_and_bytes(fmt):
     ("%%%not-base64%%%", "not valid base64"),
     (b"GIF89a....", "neither JPEG nor PNG"),
     (encoded(frame(1), "JPEG")[:200], "do not decode"),
-    (b64(frame(1, (100, 100, 3))), "100x100"),
+    (b64(frame(1, (2049, 4, 3))), "2049x4"),  # any size up to 2048 a side is letterboxed; past it, refused
     (12, "int"),
 ])
 def test_decode_errors_name_the_view(value, received):
