@@ -77,7 +77,9 @@ def test_overlong_instruction_names_the_field(policy):
 @pytest.mark.parametrize("mutate, field", [
     (lambda d: d["images"].pop("left_wrist"), "images"),
     (lambda d: d["images"].__setitem__("extra_cam", d["images"]["top"]), "images"),
-    (lambda d: d["images"].__setitem__("top", np.zeros((10, 10, 3), np.uint8)), "images.top"),
+    # any size up to MAX_IMAGE_SIDE is letterboxed (geact_proto.images): 4 channels or 4096 px is no frame
+    (lambda d: d["images"].__setitem__("top", np.zeros((10, 10, 4), np.uint8)), "images.top"),
+    (lambda d: d["images"].__setitem__("top", np.zeros((4096, 10, 3), np.uint8)), "images.top"),
     (lambda d: d["images"].__setitem__("top", np.zeros((256, 384, 3), np.float32)), "images.top"),
     (lambda d: d.__setitem__("state", [0.0] * 13), "state"),
     (lambda d: d.__setitem__("state", [float("nan")] + [0.0] * 13), "state"),
