@@ -27,6 +27,11 @@ def _recipe(out: Path, *extra: str) -> subprocess.Popen:
                             env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")))
 
 
+# The tests that read the whole debug recipe's run (~6 min of `make test` on 2 cores, most of it the
+# fixture) run in `make test-slow`, which CI runs after `make test`: `make test` stays under 15 min.
+RECIPE_RUN = pytest.mark.slow
+
+
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
     """Run the debug recipe, SIGTERM it once the coae run has started, then --resume it to the end."""
@@ -44,6 +49,7 @@ def finished(tmp_path_factory):
     return out, first.returncode, text_first, second.returncode, text_second
 
 
+@RECIPE_RUN
 @pytest.mark.timeout(2700)  # the fixture runs the whole recipe twice: ~2 min on 2 idle cores, far more when loaded
 def test_sigterm_stops_cleanly_and_resume_finishes(finished):
     out, rc1, text1, rc2, text2 = finished
@@ -55,6 +61,7 @@ def test_sigterm_stops_cleanly_and_resume_finishes(finished):
     assert "record" in state["done"]  # the first run finished recording before the kill
 
 
+@RECIPE_RUN
 def test_recording_and_evaluation_seeds_are_disjoint(finished):
     out = finished[0]
     state = json.loads((out / "recipe.json").read_text())
@@ -68,6 +75,7 @@ def test_recording_and_evaluation_seeds_are_disjoint(finished):
     assert gate["policy"] == "oracle-future" and {s for row in gate["tasks"] for s in row["seeds"]} == used
 
 
+@RECIPE_RUN
 def test_exported_checkpoint_is_half_precision_and_serves(finished):
     out = finished[0]
     ck = out / "checkpoint"
@@ -84,6 +92,7 @@ def test_exported_checkpoint_is_half_precision_and_serves(finished):
     assert (out / "eval" / "results.png").stat().st_size > 0
 
 
+@RECIPE_RUN
 def test_finished_run_needs_resume_and_then_does_nothing(finished):
     out = finished[0]
     again = _recipe(out)
@@ -98,6 +107,7 @@ def test_finished_run_needs_resume_and_then_does_nothing(finished):
     assert json.loads((out / "recipe.json").read_text())["done"] == before
 
 
+@RECIPE_RUN
 def test_init_continues_a_checkpoint_with_its_coae_frozen(finished, tmp_path):
     """`--init`: no coae run, the cache is encoded by the init checkpoint's CoAE, and the merged
     checkpoint carries that CoAE unchanged (svp and idm started from it and trained on)."""
@@ -129,6 +139,7 @@ def test_registry_and_configs():
         RECIPES.get("simm")
 
 
+@RECIPE_RUN
 @pytest.mark.timeout(2700)  # run alone (-k), it builds the module's recipe fixture itself
 def test_data_from_trains_on_another_runs_recordings_and_cache(finished, tmp_path):
     """`--data-from RUN`: nothing is recorded or cached in the new folder, RUN's seeds are kept for
