@@ -138,6 +138,7 @@ class Stack:
         self.commands: dict[str, list[str]] = {}
         self.instance = uuid.uuid4().hex[:12]  # the gateway's /readyz says it: our gateway, not another server
         self.tails: dict[str, deque] = {}  # child name -> its last output lines (printed when it dies)
+        self.forwarders: dict[str, threading.Thread] = {}  # child name -> the thread copying its output
         # Every child's settings, built (and so checked) before any child starts; each child's command
         # line is its settings written as flags (dataclass_cli.to_argv), parsed back by services/cli.py.
         self.plan: list[tuple[str, GatewaySettings | WorkerSettings]] = [
@@ -174,12 +175,15 @@ class Stack:
         self.commands[name] = cmd
         self.children.append((name, proc))
         self.tails[name] = tail = deque(maxlen=TAIL_LINES)
-        threading.Thread(target=_forward, args=(proc.stdout, tail), name=f"out-{name}", daemon=True).start()
+        self.forwarders[name] = t = threading.Thread(target=_forward, args=(proc.stdout, tail), name=f"out-{name}",
+                                                      daemon=True)
+        t.start()
         print(f"geact serve: started {name} (pid {proc.pid})", flush=True)
 
     def report_exit(self, name: str, p: subprocess.Popen) -> None:
         """A child is gone: its exit status and its last lines (what it said before dying)."""
-        time.sleep(0.2)  # let the forwarding thread drain what the child wrote last
+        if name in self.forwarders:  # it ends at the child's end of output: then every last line is in
+            self.forwarders[name].join(2.0)  # (bounded: a grandchild may still hold the pipe open)
         lines = list(self.tails.get(name, ()))
         print(f"geact serve: {name} (pid {p.pid}) exited with {p.returncode}; its last {len(lines)} lines:",
               flush=True)

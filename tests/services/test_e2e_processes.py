@@ -21,7 +21,7 @@ from geact_proto.zconfig import ZenohSettings, open_session
 
 from services.launcher import free_port
 from tests.fixtures.bodies import frame, json_body, msgpack_doc
-from tests.fixtures.network import endpoint, kill_group, popen, wait_for
+from tests.fixtures.network import endpoint, kill_group, next_payload, popen, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 STAGE_TIMEOUT = 3.0
@@ -48,14 +48,9 @@ def _spawn(args: list[str]) -> subprocess.Popen:
 
 def _recv(sub, within_s: float, required: bool = True) -> bytes | None:
     """The next sample's payload on `sub`, or None (or a failure, when `required`) after `within_s`."""
-    deadline = time.monotonic() + within_s
-    while time.monotonic() < deadline:
-        sample = sub.handler.try_recv()
-        if sample is not None:
-            return sample.payload.to_bytes()
-        time.sleep(0.01)
-    assert not required, f"nothing arrived on {sub.key_expr} within {within_s} s"
-    return None
+    payload = next_payload(sub, within_s)
+    assert payload is not None or not required, f"nothing arrived on {sub.key_expr} within {within_s} s"
+    return payload
 
 
 # Not marked `slow` on purpose: the issue wants this real multi-process run in every test run

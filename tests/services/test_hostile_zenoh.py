@@ -12,8 +12,6 @@ a RuntimeError reported as internal).
 
 from __future__ import annotations
 
-import time
-
 import msgpack
 import numpy as np
 import pytest
@@ -50,7 +48,7 @@ from tests.fixtures.bodies import VIEWS, msgpack_doc
 from tests.fixtures.fake_policy import FakePolicy
 from tests.fixtures.gateway import stub_gateway
 from tests.fixtures.hostile import msgpack_bodies
-from tests.fixtures.network import endpoint, wait_for
+from tests.fixtures.network import endpoint, next_payload, wait_for
 from tests.fixtures.strategies import HOSTILE, assert_names_field, field_head, hostile_msgpack, mutated, outcome
 
 ROBOT = "fuzz-robot"
@@ -58,13 +56,7 @@ REPLY_TIMEOUT_S = 30.0  # generous: 2 shared cores, other jobs
 
 
 def _next(sub, timeout: float = REPLY_TIMEOUT_S):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        sample = sub.handler.try_recv()
-        if sample is not None:
-            return sample.payload.to_bytes()
-        time.sleep(0.0005)
-    return None
+    return next_payload(sub, timeout, every=0.0005)
 
 
 # --------------------------------------------------------------------------- observations
