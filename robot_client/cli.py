@@ -57,6 +57,8 @@ def simulate(task: str = typer.Option(..., "--task", help="a name from `robot_cl
              server: str | None = typer.Option(None, help="gateway URL (HTTP POST /act) [default: "
                                                   "http://127.0.0.1:8000]"),
              zenoh: str | None = typer.Option(None, help="Zenoh endpoint of the gateway (instead of HTTP)"),
+             secure: str | None = typer.Option(None, metavar="DIR", help="with --zenoh: the security profile "
+                                               "(`geact certs DIR`): TLS and this robot's own credentials"),
              openpi: str | None = typer.Option(None, help="HOST:PORT of an openpi websocket (the gateway's "
                                                   "--openpi-port): drive the robot through openpi-client's "
                                                   "WebsocketClientPolicy; implies --policy remote"),
@@ -95,7 +97,8 @@ def simulate(task: str = typer.Option(..., "--task", help="a name from `robot_cl
         loop = LoopConfig(async_mode=async_mode, execution=execution, delay_steps=parse_delay(delay_steps),
                           max_guidance=max_guidance, execute_n=execute_n)
         policy = choose_policy(policy, server, zenoh, openpi)
-        cfg = RunConfig(task=task, policy=policy, server=server or DEFAULT_SERVER, zenoh=zenoh, openpi=openpi,
+        cfg = RunConfig(task=task, policy=policy, server=server or DEFAULT_SERVER, zenoh=zenoh, secure=secure,
+                        openpi=openpi,
                         episodes=episodes,
                         seed=seed, video=video,
                         loop=loop, ood=_ood(ood),

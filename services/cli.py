@@ -19,6 +19,7 @@ from pathlib import Path
 import typer
 
 from geact_server.tyro_cli import command
+from services.certs import CertsSettings
 from services.gateway.settings import GatewaySettings
 from services.launcher import ServeSettings
 from services.worker_settings import WorkerSettings
@@ -118,9 +119,19 @@ def gateway(s: GatewaySettings) -> None:
                log_level=s.log_level, access_log=False, timeout_graceful_shutdown=2)
 
 
+def certs(s: CertsSettings) -> None:
+    """Write a security profile for the secured bus: a CA, per-role certificates (or passwords), the rules."""
+    import json
+
+    from services.certs import make_profile
+
+    print(json.dumps(make_profile(s)))
+
+
 def register(app: typer.Typer) -> None:
     # Each command's command line is its settings class's fields (nested ones flattened), parsed by tyro.
     command(app, ServeSettings, serve)
+    command(app, CertsSettings, certs)
     command(app, WorkerSettings, worker)
     command(app, GatewaySettings, gateway)
 

@@ -37,7 +37,8 @@ from typing import Annotated
 from tyro.conf import arg
 
 from geact_proto import ACTION_KEY_TEMPLATE, OBSERVATION_KEY_TEMPLATE, WORKER_KINDS
-from geact_proto.zconfig import DEFAULT_ENDPOINT, ZenohSettings, split_endpoints
+from geact_proto.zconfig import DEFAULT_ENDPOINT, ZenohSettings, secured, split_endpoints
+from geact_proto.zsecurity import GATEWAY
 
 from geact_server.tyro_cli import bounded, one_of, text_form, to_argv
 from services.batching import BatchSettings
@@ -90,6 +91,9 @@ class ServeSettings:
     """HTTP port"""
     zenoh_listen: str = DEFAULT_ENDPOINT
     """Zenoh endpoint the gateway listens on"""
+    secure: Annotated[str | None, arg(metavar="DIR")] = None
+    """run the whole stack on the secured bus of this profile (`geact certs DIR`): TLS, each process its own
+    certificate or password, the gateway's access control (docs/serving.md, "The secured bus")"""
     replicas: Annotated[dict[str, int], text_form(parse_replicas, replicas_text, metavar="KIND=N,...")] = field(
         default_factory=lambda: parse_replicas(""))
     """replicas per worker kind, e.g. svp=2,idm=2"""
@@ -123,6 +127,8 @@ class ServeSettings:
     def __post_init__(self) -> None:
         if self.preset is not None and self.checkpoint is not None:
             raise ValueError("serve: give one of --preset or --checkpoint, not both")
+        if self.secure is not None:  # checked before any child starts: a bad profile names its file now
+            secured(ZenohSettings(listen=split_endpoints(self.zenoh_listen)), self.secure, GATEWAY)
 
 
 def gateway_settings(s: ServeSettings, instance_id: str | None = None) -> GatewaySettings:
@@ -131,14 +137,15 @@ def gateway_settings(s: ServeSettings, instance_id: str | None = None) -> Gatewa
                            timeouts=StageTimeouts.uniform(s.stage_timeout_s),
                            model_name=f"geact-{s.preset}" if s.preset else "geact", instance_id=instance_id,
                            http_host=s.http_host, http_port=s.http_port, openpi_port=s.openpi_port,
-                           drain_timeout_s=s.drain_timeout_s)
+                           drain_timeout_s=s.drain_timeout_s, secure=s.secure)
 
 
 def worker_settings(s: ServeSettings, kind: str, metrics_port: int | None = None) -> WorkerSettings:
     """A worker `geact serve` starts: connected to the gateway's endpoint, serving --preset or --checkpoint."""
     return WorkerSettings(kind=kind, zenoh=ZenohSettings(connect=split_endpoints(s.zenoh_listen)), preset=s.preset,
                           checkpoint=s.checkpoint, batch=s.batch,
-                          torch_threads=s.torch_threads, runtime=s.runtime, dtype=s.dtype, metrics_port=metrics_port)
+                          torch_threads=s.torch_threads, runtime=s.runtime, dtype=s.dtype, metrics_port=metrics_port,
+                          secure=s.secure)
 
 
 class Stack:
@@ -320,6 +327,9 @@ def run_stack(s: ServeSettings) -> int:
             print(f"geact serve: {name} metrics at {url}", flush=True)
         print(f"geact serve: actions are published on {ACTION_KEY_TEMPLATE}, observations accepted on "
               f"{OBSERVATION_KEY_TEMPLATE} (Zenoh {s.zenoh_listen})", flush=True)
+        if s.secure is not None:
+            print(f"geact serve: the bus is secured by {s.secure} (TLS on the same host:port; a robot connects with "
+                  f"--secure {s.secure} and its own robot-<id> credentials)", flush=True)
         while not stop.wait(0.5):
             if (dead := stack.dead_child()) is not None:
                 stack.report_exit(*dead)

@@ -303,7 +303,7 @@ def run_worker(settings: WorkerSettings, stop: threading.Event | None = None) ->
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
     worker = Worker(settings)
-    with open_session(settings.zenoh) as session:
+    with open_session(settings.bus()) as session:
         worker.start(session)
         print(f"geact worker {worker.worker_id} ready: stages {[s.value for s in settings.stages]}", flush=True)
         try:

@@ -12,7 +12,8 @@ from typing import Annotated
 from tyro.conf import Positional, Suppress, arg
 
 from geact_proto import DEFAULT_MAX_BYTES, WORKER_KINDS, WORKER_STAGES, Stage
-from geact_proto.zconfig import DEFAULT_ENDPOINT, ZenohSettings
+from geact_proto.zconfig import DEFAULT_ENDPOINT, ZenohSettings, secured
+from geact_proto.zsecurity import worker_role
 
 from geact_server.tyro_cli import FromEnv, bounded, one_of
 from services.batching import BatchSettings
@@ -45,6 +46,9 @@ class WorkerSettings:
     """worker kind"""
     zenoh: Annotated[ZenohSettings, arg(constructor=WORKER_ZENOH)] = field(default_factory=WORKER_ZENOH)
     """where this worker's Zenoh session connects"""
+    secure: Annotated[str | None, arg(metavar="DIR")] = None
+    """security profile folder (`geact certs DIR`): TLS links, this worker's certificate or password, and
+    no fallback to an open bus (docs/serving.md, "The secured bus")"""
     preset: str | None = None
     """preset with RANDOM weights (debug, small, sim, paper)"""
     checkpoint: Annotated[str | None, arg(metavar="DIR", help=CHECKPOINT_HELP, help_behavior_hint=SHIPPED)] = None
@@ -85,6 +89,12 @@ class WorkerSettings:
             raise ValueError(f"WorkerSettings.torch_threads: expected >= 1, got {self.torch_threads}")
         if self.metrics_port is not None and not 0 <= self.metrics_port <= 65535:
             raise ValueError(f"WorkerSettings.metrics_port: expected 0..65535 or None, got {self.metrics_port}")
+        if self.secure is not None:
+            self.bus()  # a bad profile fails here, before the model loads, naming its file
+
+    def bus(self) -> ZenohSettings:
+        """The session settings: `zenoh`, on the secured bus as worker-<kind> with --secure."""
+        return secured(self.zenoh, self.secure, worker_role(self.kind))
 
     @property
     def stages(self) -> tuple[Stage, ...]:

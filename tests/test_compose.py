@@ -97,3 +97,28 @@ def test_interpolation():
     assert interpolate("${A:-x ${B:-y}}", {}) == "x y"
     assert interpolate("${A:-x ${B:-y}}", {"B": "b"}) == "x b"
     assert interpolate("${A:-x}", {"A": "a"}) == "a"
+
+
+def test_the_secured_variant_puts_every_process_on_the_profile(tmp_path):
+    """compose.secure.yaml: each gateway/worker command parses with --secure (the profile checked as
+    at start: here a real `geact certs` folder stands in for the /certs mount) and dials tls/;
+    zenohd's config names the files under /certs, where the variant mounts the profile."""
+    import json
+
+    from services.certs import CertsSettings, make_profile
+
+    make_profile(CertsSettings(out=str(tmp_path), hosts=("router",)))
+    secure = yaml.safe_load((ROOT / "compose.secure.yaml").read_text())["services"]
+    base = compose()["services"]
+    assert set(secure) <= set(base)
+    for name in ("gateway", "grounding", "svp", "idm"):
+        argv = [a.replace("/certs", str(tmp_path)) for a in command_of(secure[name], {})]
+        params = parse_with_cli(argv)
+        assert params["secure"] == str(tmp_path), name
+        assert all(ep.startswith("tls/") for ep in params["zenoh"]["connect"]), name
+        (mount,) = secure[name]["volumes"]
+        assert interpolate(mount, {}).split(":")[1] == "/certs"
+    router = json.loads((tmp_path / "zenohd.json5").read_text())
+    tls = router["transport"]["link"]["tls"]
+    assert tls["listen_certificate"] == "/certs/router/cert.pem" and tls["enable_mtls"] is True
+    assert secure["router"]["command"][:2] == ["-c", "/certs/zenohd.json5"]

@@ -19,12 +19,15 @@ gateway, keeps zenoh's own connect defaults and does not size a shared-memory po
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Literal
+
+from geact_proto.zsecurity import SecurityProfile, secure_endpoint
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 SHM_POOL_BYTES = 128 * 1024 * 1024
@@ -49,8 +52,15 @@ class ZenohSettings:
     shared_memory: bool = True
     retry_init_ms: int = 200  # reconnect quickly when a peer (the gateway) comes back
     retry_max_ms: int = 1000
+    # The secured bus (geact_proto/zsecurity.py): TLS links, this role's credentials and, on a
+    # session that listens, the access control of every role. None: the open bus.
+    security: SecurityProfile | None = None
+    role: str | None = None
 
     def __post_init__(self) -> None:
+        if (self.security is None) != (self.role is None):
+            raise ValueError(f"ZenohSettings: security and role go together, got security "
+                             f"{self.security and self.security.root} and role {self.role!r}")
         if self.mode not in ("peer", "router", "client"):
             raise ValueError(f"ZenohSettings.mode: expected 'peer', 'router' or 'client', got {self.mode!r}")
         for ep in (*self.listen, *self.connect):
@@ -67,6 +77,16 @@ class ZenohSettings:
         return cls(mode=mode, listen=split_endpoints(listen), connect=split_endpoints(connect))  # type: ignore[arg-type]
 
 
+def secured(s: ZenohSettings, profile_dir: str | None, role: str) -> ZenohSettings:
+    """`s` on the secured bus as `role` when a profile folder is given (`--secure DIR`), else `s`.
+    The profile is loaded and checked here, so a process fails at start, naming the bad file."""
+    if profile_dir is None:
+        return s
+    out = dataclasses.replace(s, security=SecurityProfile.load(profile_dir), role=role)
+    config_dict(out)  # the role's own files too (certificate, key, password), now
+    return out
+
+
 def explicit_endpoints(mode: str, listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()) -> dict[str, object]:
     """What every geact session shares (json5 path -> value): these endpoints and no others, with
     multicast and gossip scouting off."""
@@ -80,9 +100,13 @@ def explicit_endpoints(mode: str, listen: tuple[str, ...] = (), connect: tuple[s
 
 
 def config_dict(s: ZenohSettings) -> dict[str, object]:
-    """The settings as (json5 path -> value), also used by tests and the docs."""
+    """The settings as (json5 path -> value), also used by tests and the docs. With a security
+    profile every endpoint is tls/ and the profile's files are checked here, before any session."""
+    listen, connect = s.listen, s.connect
+    if s.security is not None:
+        listen, connect = tuple(map(secure_endpoint, listen)), tuple(map(secure_endpoint, connect))
     out: dict[str, object] = {
-        **explicit_endpoints(s.mode, s.listen, s.connect),
+        **explicit_endpoints(s.mode, listen, connect),
         "transport/shared_memory/enabled": s.shared_memory,
         "transport/shared_memory/transport_optimization/pool_size": s.shm_pool_bytes,
     }
@@ -91,6 +115,8 @@ def config_dict(s: ZenohSettings) -> dict[str, object]:
         out["connect/exit_on_failure"] = False
         out["connect/retry"] = {"period_init_ms": s.retry_init_ms, "period_max_ms": s.retry_max_ms,
                                 "period_increase_factor": 2}
+    if s.security is not None:
+        out.update(s.security.session_entries(s.role, listening=bool(listen)))
     return out
 
 

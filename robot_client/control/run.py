@@ -22,6 +22,7 @@ class RunConfig:
     policy: str = "remote"  # remote (the model behind server / zenoh / openpi) | scripted | expert
     server: str = DEFAULT_SERVER
     zenoh: str | None = None  # a Zenoh endpoint (e.g. tcp/127.0.0.1:7447): talk Zenoh, not HTTP
+    secure: str | None = None  # with zenoh: the security profile folder (geact_proto/zsecurity.py)
     openpi: str | None = None  # HOST:PORT of an openpi websocket: talk through openpi-client
     episodes: int = 1
     seed: int = 0
@@ -42,6 +43,9 @@ class RunConfig:
             raise ValueError(f"episodes: expected >= 1, got {self.episodes}")
         if self.policy == "remote" and not self.render:
             raise ValueError("a remote policy needs rendered views (render=True)")
+        if self.secure is not None and not self.zenoh:
+            raise ValueError(f"--secure {self.secure}: the secured bus is the Zenoh path; give --zenoh ENDPOINT too "
+                             "(HTTP is guarded by its token, GEACT_API_TOKEN)")
         if self.openpi is not None:
             from robot_client.control.openpi_policy import parse_address
             parse_address(self.openpi)
@@ -53,14 +57,14 @@ class RunConfig:
 
 
 def policy_client(server: str, zenoh: str | None, timeout_s: float, token: str | None, robot_id: str,
-                  openpi: str | None = None):
+                  openpi: str | None = None, secure: str | None = None):
     """The remote policy's transport: openpi-client's websocket or Zenoh when given, else HTTP POST /act."""
     if openpi:
         from robot_client.control.openpi_policy import OpenpiPolicyClient
         return OpenpiPolicyClient(openpi, token=token, robot_id=robot_id)
     if zenoh:
         from geact_proto.client import ZenohPolicyClient
-        return ZenohPolicyClient(zenoh, timeout=timeout_s, robot_id=robot_id)
+        return ZenohPolicyClient(zenoh, timeout=timeout_s, robot_id=robot_id, secure=secure)
     from geact_proto.client import HttpPolicyClient
     return HttpPolicyClient(server, timeout=timeout_s, token=token, robot_id=robot_id)
 
@@ -91,7 +95,8 @@ def run(cfg: RunConfig) -> dict:
                                  recording_name=f"{cfg.task} seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1}")
     client = None
     if cfg.policy == "remote":
-        client = policy_client(cfg.server, cfg.zenoh, cfg.timeout_s, cfg.token, cfg.loop.robot_id, cfg.openpi)
+        client = policy_client(cfg.server, cfg.zenoh, cfg.timeout_s, cfg.token, cfg.loop.robot_id, cfg.openpi,
+                               cfg.secure)
     video = None
     if cfg.video:
         from robot_client.control.video import VideoWriter

@@ -47,6 +47,8 @@ class EvalConfig:
     """gateway URL (HTTP POST /act); or --zenoh"""
     zenoh: str | None = None  # ... or its Zenoh endpoint: exactly one of the two
     """Zenoh endpoint of the gateway; or --server"""
+    secure: Annotated[str | None, arg(metavar="DIR")] = None
+    """with --zenoh: the security profile (`geact certs DIR`): TLS and this robot's own credentials"""
     episodes: int = 10
     """episodes per task (seeds S .. S+N-1)"""
     seed: Annotated[int, arg(help=f"first episode seed S; S+N-1 must be < {RECORD_SEED_BASE}")] = 0
@@ -66,6 +68,8 @@ class EvalConfig:
             raise ValueError(f"--suite: expected one of {list(SUITES)}, got {self.suite!r}")
         if self.policy not in POLICIES:
             raise ValueError(f"--policy: expected {'|'.join(POLICIES)}, got {self.policy!r}")
+        if self.secure is not None and not self.zenoh:
+            raise ValueError(f"--secure {self.secure}: the secured bus is the Zenoh path; give --zenoh ENDPOINT too")
         if self.policy == "expert":
             self._check_expert()
         elif bool(self.server) == bool(self.zenoh):
@@ -114,7 +118,7 @@ def run_suite(cfg: EvalConfig, progress: Progress | None = None, client=None) ->
     cases, seeds = cfg.cases(), cfg.seeds
     own = client is None and cfg.policy == "remote"
     if own:
-        client = policy_client(cfg.server, cfg.zenoh, cfg.timeout_s, cfg.token, cfg.loop.robot_id)
+        client = policy_client(cfg.server, cfg.zenoh, cfg.timeout_s, cfg.token, cfg.loop.robot_id, secure=cfg.secure)
     t0, started = time.monotonic(), time.strftime("%Y-%m-%dT%H:%M:%S%z")
     rows = []
     try:

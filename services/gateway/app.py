@@ -55,7 +55,7 @@ def create_app(settings: GatewaySettings, openpi: OpenpiSettings | None = None) 
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        with open_session(settings.zenoh) as session:
+        with open_session(settings.bus()) as session:
             gw = Gateway(settings, session, metrics)
             if settings.serve_observations:
                 gw.observations = _serve_observations(gw)

@@ -10,7 +10,8 @@ from typing import Annotated
 from tyro.conf import Suppress, arg
 
 from geact_proto import DEFAULT_MAX_BYTES, Stage
-from geact_proto.zconfig import DEFAULT_ENDPOINT, ZenohSettings
+from geact_proto.zconfig import DEFAULT_ENDPOINT, ZenohSettings, secured
+from geact_proto.zsecurity import GATEWAY
 
 from geact_server.tyro_cli import bounded, text_form
 from services.zenoh_cli import zenoh_flags
@@ -82,6 +83,9 @@ class GatewaySettings:
 
     zenoh: Annotated[ZenohSettings, arg(constructor=GATEWAY_ZENOH)] = field(default_factory=GATEWAY_ZENOH)
     """where the gateway's Zenoh session listens (the workers connect to it)"""
+    secure: Annotated[str | None, arg(metavar="DIR")] = None
+    """security profile folder (`geact certs DIR`): TLS links, the gateway's certificate or password,
+    access control on its listener and no fallback to an open bus (docs/serving.md, "The secured bus")"""
     timeouts: Annotated[StageTimeouts, text_form(_uniform, _uniform_seconds, metavar="SECONDS"),
                         arg(name="stage-timeout")] = field(default_factory=StageTimeouts)
     """seconds per stage hop before 503 (decode: at least 30)"""
@@ -147,6 +151,12 @@ class GatewaySettings:
             raise ValueError(f"GatewaySettings.futures_kept: expected >= 1, got {self.futures_kept}")
         if self.api_token is not None and not self.api_token.strip():
             raise ValueError("GatewaySettings.api_token: expected a non-empty token or None")
+        if self.secure is not None:
+            self.bus()  # a bad profile fails here, at start, naming its file (never an open bus)
+
+    def bus(self) -> ZenohSettings:
+        """The session settings: `zenoh`, on the secured bus as the gateway with --secure."""
+        return secured(self.zenoh, self.secure, GATEWAY)
 
     @staticmethod
     def token_from_env() -> str | None:

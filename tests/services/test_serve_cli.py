@@ -122,12 +122,12 @@ def test_todays_worker_and_gateway_flags_stay():
         "kind": None, "--connect": DEFAULT_ENDPOINT, "--listen": "", "--mode": "peer", "--preset": "None",
         "--checkpoint": "None", "--seed": "0", "--worker-id": "None", "--max-batch": "8", "--max-wait-ms": "1.0",
         "--torch-threads": "1", "--runtime": "default", "--dtype": "fp32", "--device": "cpu", "--metrics-port": "None",
-        "--metrics-host": "127.0.0.1", "--log-level": "info"}
+        "--metrics-host": "127.0.0.1", "--log-level": "info", "--secure": "None"}
     assert defaults(GatewaySettings) == {
         "--zenoh-listen": DEFAULT_ENDPOINT, "--connect": "", "--mode": "peer", "--http-host": "127.0.0.1",
         "--http-port": "8000", "--stage-timeout": "10.0", "--max-body-mb": "32.0", "--body-timeout": "30.0",
         "--model-name": "None", "--instance-id": "None", "--log-level": "info", "--openpi-port": "None",
-        "--console-robots": "8", "--drain-timeout": "2.0"}
+        "--console-robots": "8", "--drain-timeout": "2.0", "--secure": "None"}
 
 
 @pytest.fixture
@@ -241,23 +241,33 @@ def test_gateway_bad_values_name_the_flag(gateway_cli, argv, says):
         assert x in r.output, r.output
 
 
+def _profile() -> str:
+    """A real security profile for --secure (its files are checked when the settings are built)."""
+    import tempfile
+
+    from services.certs import CertsSettings, make_profile
+
+    return make_profile(CertsSettings(out=tempfile.mkdtemp(prefix="geact-cli-profile-")))["dir"]
+
+
+PROFILE = _profile()
 # Non-default values in every field that has a flag (preset and checkpoint exclude each other: two of each).
 SERVE = [ServeSettings(preset="debug", http_host="0.0.0.0", http_port=8123, zenoh_listen="tcp/127.0.0.1:7555",
                        replicas=parse_replicas("svp=2,idm=3"), torch_threads=2, runtime="eager", dtype="fp16",
                        batch=BatchSettings(4, 2.5), stage_timeout_s=7.0, ready_timeout_s=60.0, grace_s=2.0,
                        drain_timeout_s=0.5, state_file="/s.json", openpi_port=8001, worker_metrics_port=9300,
                        keep_going=True),
-         ServeSettings(checkpoint="/ckpt")]
+         ServeSettings(checkpoint="/ckpt", secure=PROFILE)]
 WORKER = [WorkerSettings(kind="svp", zenoh=ZenohSettings(mode="client", listen=("tcp/127.0.0.1:7001",),
                                                          connect=("tcp/a:7447", "tcp/b:7447")),
                          preset="small", seed=3, worker_id="w1", batch=BatchSettings(4, 2.5), torch_threads=2,
                          device="cuda:0", runtime="compiled", dtype="bf16", metrics_port=0, metrics_host="0.0.0.0",
                          log_level="debug"),
-          WorkerSettings(kind="idm", checkpoint="/ckpt", zenoh=ZenohSettings())]
+          WorkerSettings(kind="idm", checkpoint="/ckpt", zenoh=ZenohSettings(), secure=PROFILE)]
 GATEWAY = [GatewaySettings(zenoh=ZenohSettings(mode="client", listen=(), connect=("tcp/router:7447",)),
                            timeouts=StageTimeouts.uniform(40.0), max_body_bytes=5_000_000, body_timeout_s=12.5,
                            model_name="geact-x", instance_id="abc123", console_robots=2, http_host="0.0.0.0",
-                           http_port=8001, openpi_port=0, drain_timeout_s=0.5, log_level="warning")]
+                           http_port=8001, openpi_port=0, drain_timeout_s=0.5, log_level="warning", secure=PROFILE)]
 
 
 @pytest.mark.parametrize("settings", [*SERVE, *WORKER, *GATEWAY], ids=lambda s: type(s).__name__)

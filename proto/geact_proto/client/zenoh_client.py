@@ -20,6 +20,7 @@ from geact_proto.keys import action_key, check_robot_id, observation_key
 from geact_proto.schemas import ActionChunk, Observation
 from geact_proto.schemas._base import raise_if_error
 from geact_proto.zconfig import explicit_endpoints, zenoh_config
+from geact_proto.zsecurity import SecurityProfile, robot_role, secure_endpoint
 
 # Subscriptions propagate to the gateway asynchronously; an observation put before the gateway
 # knows our subscriber would get its reply published to nobody.
@@ -32,7 +33,11 @@ MATCH_EVERY = 64  # while waiting for a reply, look at the matching status every
 
 
 class ZenohPolicyClient:
-    def __init__(self, endpoint: str, timeout: float = 10.0, robot_id: str = "default", *, mode: str = "peer"):
+    def __init__(self, endpoint: str, timeout: float = 10.0, robot_id: str = "default", *, mode: str = "peer",
+                 secure: str | None = None):
+        """`secure`: a security profile folder (geact_proto/zsecurity.py): the link is TLS and the
+        robot shows its own robot-<robot_id> credentials; the gateway lets it publish only its own
+        observations and receive only its own actions."""
         try:
             import zenoh
         except ImportError as exc:  # the `client` extra
@@ -44,7 +49,12 @@ class ZenohPolicyClient:
         self.robot_id = check_robot_id(robot_id)
         self.endpoint, self.timeout = endpoint, timeout
         # explicit endpoints only: no multicast (absent in Docker and many labs), no gossip
-        self._session = zenoh.open(zenoh_config(explicit_endpoints(mode, connect=(endpoint,))))
+        entries = explicit_endpoints(mode, connect=(endpoint,))
+        if secure is not None:  # checked before the session opens: a bad profile names its file
+            profile = SecurityProfile.load(secure)
+            entries = {**explicit_endpoints(mode, connect=(secure_endpoint(endpoint),)),
+                       **profile.session_entries(robot_role(self.robot_id), listening=False)}
+        self._session = zenoh.open(zenoh_config(entries))
         self._sub = self._session.declare_subscriber(action_key(self.robot_id), zenoh.handlers.FifoChannel(64))
         self._pub = self._session.declare_publisher(observation_key(self.robot_id))
         time.sleep(SUBSCRIBE_SETTLE_S)
