@@ -311,3 +311,33 @@ def test_view_aliases_in_the_registry():
         with pytest.raises(ValidationFailure) as info:
             Embodiment(**base, view_aliases=bad)
         assert info.value.field == "x.view_aliases"
+
+
+def test_four_clients_at_once_are_all_served_and_never_see_a_traceback(stack):
+    """openpi's own server runs infer on its event loop (openpi #717) and sends tracebacks (#1039):
+    here 4 connections infer at once and each gets its own chunk; a bad observation on each gets a
+    text frame that names the field and carries no traceback. (Throughput: benchmarks.openpi_clients.)"""
+    import threading
+
+    clients = [websocket_client_policy.WebsocketClientPolicy("127.0.0.1", stack.openpi_port) for _ in range(4)]
+    got, said = [None] * 4, [None] * 4
+    go = threading.Barrier(4)
+
+    def work(i: int) -> None:
+        go.wait()
+        got[i] = clients[i].infer(aloha_obs(100 + i))["actions"].shape
+        try:
+            clients[i].infer({k: v for k, v in aloha_obs(i).items() if k != "state"})
+        except RuntimeError as e:
+            said[i] = str(e)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    for c in clients:
+        c._ws.close()
+    assert got == [(52, 14)] * 4
+    assert all(s is not None and envelope(RuntimeError(s))["field"] == "state" for s in said), said
+    assert not any("Traceback" in s or 'File "' in s for s in said), said
