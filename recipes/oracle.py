@@ -236,8 +236,10 @@ class _Doc:
 
 def run_suite(kind: str, checkpoint: str | None, suite: str = "pick", episodes: int = 20, seed: int = 0,
               tasks: tuple[str, ...] = (), ood: str | None = None, noise_scale: float | None = None,
-              dagger: str | None = None, progress=None, max_steps: int | None = None) -> dict:
-    """`max_steps` cuts every episode short (the tests); None keeps each task's own limit."""
+              dagger: str | None = None, progress=None, max_steps: int | None = None,
+              execute_n: int = EXECUTE_N) -> dict:
+    """`max_steps` cuts every episode short (the tests); None keeps each task's own limit.
+    `execute_n` rows of each chunk run before the next call (the paper's 30, App. B.6)."""
     if kind not in POLICIES:
         raise ValueError(f"--policy: expected one of {list(POLICIES)}, got {kind!r}")
     if kind != "expert" and not checkpoint:
@@ -260,14 +262,15 @@ def run_suite(kind: str, checkpoint: str | None, suite: str = "pick", episodes: 
         results = []
         for s in seeds:
             results.append(run_episode(kind, case.target, s, model, case.ood_spec() if case.ood else spec,
-                                       noise_scale, writer, max_steps=max_steps))
+                                       noise_scale, writer, execute_n=execute_n, max_steps=max_steps))
             if progress:
                 progress.episode(case, results[-1])
         rows.append(report.case_record(case, results))
     name = "replan-expert" if model is None else f"{model.model_name} ({kind}, IDM noise x{noise_scale:g})"
     doc = report.document(_Doc(suite, episodes, seed), rows, model=name, started=started,
                           wall_s=time.monotonic() - t0)
-    doc.update(transport="in-process", policy=kind, noise_scale=noise_scale, checkpoint=checkpoint)
+    doc.update(transport="in-process", policy=kind, noise_scale=noise_scale, checkpoint=checkpoint,
+               execute_n=execute_n)
     if writer is not None:
         doc["dagger"] = writer.close()
     return doc
@@ -286,12 +289,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ood", default=None, help="one OOD switch for every case, as robot_client spells it")
     ap.add_argument("--noise-scale", type=float, default=None,
                     help="IDM sampler noise (default: the checkpoint's idm_noise, as served)")
+    ap.add_argument("--execute-n", type=int, default=EXECUTE_N,
+                    help=f"rows of each chunk run before the next call (default {EXECUTE_N}, the paper's)")
     ap.add_argument("--dagger", default=None, metavar="DIR", help="also write expert-labelled IDM samples here")
     ap.add_argument("--out", required=True, help="folder for results.json / results.md / results.png")
     a = ap.parse_args(argv)
     with EvalProgress() as progress:
         doc = run_suite(a.policy, a.checkpoint, a.suite, a.episodes, a.seed, tuple(a.task), a.ood, a.noise_scale,
-                        a.dagger, progress=progress)
+                        a.dagger, progress=progress, execute_n=a.execute_n)
     paths = report.write(doc, a.out)
     print(report.markdown(doc))
     print(json.dumps({"macro": doc["macro"], "files": [str(p) for p in paths]}), file=sys.stderr)

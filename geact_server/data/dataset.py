@@ -46,13 +46,15 @@ class TrainingData(torch.utils.data.Dataset):
 
     def __init__(self, sources: Sequence, phase: str, schedule: ScheduleConfig, norm: dict[str, NormStats],
                  embodiments: Sequence[str], seed: int = 0, cfg: SampleConfig = SampleConfig(),
-                 latent_cache=None, keep_decoded: int = 0, head_frame: bool = True):
+                 latent_cache=None, keep_decoded: int = 0, head_frame: bool = True,
+                 episode_weights: dict[tuple[int, int], int] | None = None):
         self.sources, self.phase, self.schedule, self.cfg = list(sources), phase, schedule, cfg
         self.norm, self.embodiments, self.seed = norm, tuple(embodiments), int(seed)
         self.cache, self.keep_decoded = latent_cache, keep_decoded
         # False for a text-only VLM (it never reads the head frame): no video decoded for it.
         self.head_frame = head_frame
-        self.index = build_index(self.sources, phase, cfg, schedule)  # [M, 4]
+        # [M, 4]; an episode of weight k repeats its rows k times (geact_server/data/weights.py)
+        self.index = build_index(self.sources, phase, cfg, schedule, episode_weights)
         self._decoded: OrderedDict = OrderedDict()
         for s in self.sources:
             if s.embodiment not in self.embodiments:

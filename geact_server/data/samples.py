@@ -10,7 +10,7 @@ upper keeps every frame inside the episode. Episodes without segments (IDM data)
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -94,9 +94,13 @@ def episode_items(length: int, segments: Sequence[Segment], phase: str, cfg: Sam
     return out
 
 
-def build_index(sources, phase: str, cfg: SampleConfig, schedule: ScheduleConfig) -> np.ndarray:
-    """int64 [M, 4] rows (source, episode, f0, segment or -1); raises NoUsableSamples naming why."""
+def build_index(sources, phase: str, cfg: SampleConfig, schedule: ScheduleConfig,
+                weights: Mapping[tuple[int, int], int] | None = None) -> np.ndarray:
+    """int64 [M, 4] rows (source, episode, f0, segment or -1); raises NoUsableSamples naming why.
+    `weights[(source, episode)] = k` repeats that episode's rows k times (0 drops it; unnamed: 1), so
+    an epoch draws it k times as often and the sampler stays a plain permutation (resumable)."""
     require(phase in PHASES, "build_index", "phase", f"one of {PHASES}", phase)
+    weights = weights or {}
     needs = PHASE_NEEDS[phase]
     rows, why = [], []
     for si, src in enumerate(sources):
@@ -110,7 +114,7 @@ def build_index(sources, phase: str, cfg: SampleConfig, schedule: ScheduleConfig
             n_lang += bool(segs)
             items = episode_items(ds.length(e), segs, phase, cfg, schedule)
             n_short += phase != "coae" and ds.length(e) < min_clip(schedule) + 1
-            rows.extend((si, e, f0, seg) for f0, seg in items)
+            rows.extend((si, e, f0, seg) for f0, seg in items for _ in range(weights.get((si, e), 1)))
         if "instructions" in needs and n_lang == 0:
             why.append(f"{ds.root}: 0 of {len(ds)} episodes have instruction segments (phase {phase} needs them)")
         if n_short:  # only said when it is (part of) the reason

@@ -98,6 +98,8 @@ class TrainConfig:
     samples_share: Annotated[float, bounded(float, lo=0.01, hi=0.99), arg(help=(
         "idm with --samples: about this fraction of the draws comes from them (they are repeated or not; a few "
         "hundred DAgger states would else drown in demonstrations)"))] = 0.5
+    episode_weights: Annotated[str | None, arg(metavar="FILE")] = None
+    """JSON of per-episode draw weights (geact_server/data/weights.py; recipes.reach_weights writes one)"""
     lpips: Annotated[str | None, DIR] = None
     """coae: local LPIPS weights folder"""
     teachers: Annotated[dict[str, str], text_form(_teacher, _teacher_flags, metavar="NAME=DIR", repeatable=True),

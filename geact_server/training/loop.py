@@ -27,6 +27,7 @@ from geact_proto.atomic import remove_tree
 from geact_server.checkpoint import latest_checkpoint, publish_directory, write_latest
 from geact_server.data import LatentCache, ResumableSampler, TrainingData, collate, compute_norm_stats, open_sources
 from geact_server.data.samples import SampleConfig
+from geact_server.data.weights import load_episode_weights
 from geact_server.normalization import NormStats
 from geact_server.policy import Policy
 from geact_server.training.config import NEEDS_VLM, PHASE_DEFAULTS, TrainConfig
@@ -81,7 +82,9 @@ class Trainer:
         self.data = TrainingData(self.sources, cfg.phase, self.policy.cfg.schedule, self.policy.norm,
                                  self.policy.cfg.embodiments, seed=cfg.seed, cfg=SampleConfig(),
                                  latent_cache=cache, keep_decoded=cfg.keep_decoded,
-                                 head_frame=getattr(getattr(self.policy, "vlm", None), "sees_image", True))
+                                 head_frame=getattr(getattr(self.policy, "vlm", None), "sees_image", True),
+                                 episode_weights=(load_episode_weights(cfg.episode_weights, self.sources)
+                                                  if cfg.episode_weights else None))
         if cfg.samples:
             self.data = self._with_samples(self.data)
         self.sampler = ResumableSampler(len(self.data), cfg.batch, cfg.seed, self.rank, self.world)

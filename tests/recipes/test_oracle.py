@@ -141,3 +141,13 @@ def test_a_gate_writes_the_eval_report(tmp_path, debug_ckpt, kind):
     md = paths[1].read_text()
     assert "pick-red-cube-left" in md and (kind in md or "replan-expert" in md)
     assert json.loads(paths[0].read_text())["schema"] == report.SCHEMA
+
+
+def test_execute_n_sets_how_many_rows_run_between_calls():
+    """--execute-n: the expert through the chunk loop calls twice as often at 15 rows as at 30."""
+    calls = {}
+    for n in (15, 30):
+        doc = oracle.run_suite("expert", None, episodes=1, tasks=("pick-red-cube-left",), max_steps=60, execute_n=n)
+        assert doc["execute_n"] == n
+        calls[n] = doc["tasks"][0]["calls"]
+    assert calls[15] == 2 * calls[30] == 4

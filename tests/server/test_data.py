@@ -225,3 +225,46 @@ def test_aloha_camera_aliases_map_to_view_slots(tmp_path):
     # a folder with neither name of a view fails naming both
     with pytest.raises(DatasetError, match=r"features.observation.images.top.*'top' or 'cam_high'"):
         open_sources([make_dataset(tmp_path / "partial", episodes=1, views=("cam_low",) + cams[1:])])
+
+
+def test_episode_weights_repeat_drop_and_name_what_is_wrong(ds, tmp_path):
+    """--episode-weights (geact_server/data/weights.py): weight k repeats an episode's rows k times, 0
+    drops them, unnamed episodes weigh 1; a file naming a folder or an episode the run does not
+    have, or a weight that is not an integer >= 0, is refused naming it."""
+    import json
+
+    from geact_server.data.samples import build_index
+    from geact_server.data.weights import load_episode_weights, write_episode_weights
+
+    src = open_sources([ds])
+    base = build_index(src, "idm", SampleConfig(), SCHED)
+    per = {e: int((base[:, 1] == e).sum()) for e in (0, 1)}
+    path = write_episode_weights(tmp_path / "w.json", {str(ds): {0: 3, 1: 0}}, why="test")
+    w = load_episode_weights(path, src)
+    assert w == {(0, 0): 3, (0, 1): 0}
+    idx = build_index(src, "idm", SampleConfig(), SCHED, w)
+    assert int((idx[:, 1] == 0).sum()) == 3 * per[0] and int((idx[:, 1] == 1).sum()) == 0
+    assert len(build_index(src, "idm", SampleConfig(), SCHED, {(0, 1): 2})) == per[0] + 2 * per[1]
+    doc = json.loads(path.read_text())
+    for table, says in [({str(tmp_path / "other"): {"0": 2}}, "is not one of the run's --data folders"),
+                        ({str(ds): {"7": 2}}, "episode expected 0..1, got '7'"),
+                        ({str(ds): {"0": -1}}, "expected an integer >= 0, got -1"),
+                        ({str(ds): {"0": 1.5}}, "expected an integer >= 0, got 1.5")]:
+        (tmp_path / "bad.json").write_text(json.dumps({**doc, "weights": table}))
+        with pytest.raises(ValueError, match=says):
+            load_episode_weights(tmp_path / "bad.json", src)
+    (tmp_path / "bad.json").write_text(json.dumps({"weights": {}}))
+    with pytest.raises(ValueError, match="format expected"):
+        load_episode_weights(tmp_path / "bad.json", src)
+
+
+def test_the_trainer_draws_by_the_episode_weights(ds, tmp_path):
+    from geact_server.data.weights import write_episode_weights
+    from geact_server.training import TrainConfig, Trainer
+
+    def rows(**kw) -> int:
+        return len(Trainer(TrainConfig(phase="idm", data=[str(ds)], out=str(tmp_path / f"run{len(kw)}"), preset="debug",
+                                       steps=1, batch=1, warmup=1, progress=False, **kw)).data)
+
+    w = write_episode_weights(tmp_path / "w.json", {str(ds): {1: 0}}, why="test")
+    assert rows(episode_weights=str(w)) * 2 == rows()  # two episodes of one length: one dropped halves it

@@ -171,7 +171,7 @@ ROUND_TRIP = [
                 dcae_transfer="copy"),
     TrainConfig(phase="coae", data=["/d"], out="/o2", init_dcae="/dcae", zero1=True, cooldown=30, steps=100, warmup=5),
     TrainConfig(phase="idm", data=["/d"], out="/o3", latent_cache="/c", samples=["/s1", "/s2"], samples_share=0.2,
-                warmup=50),
+                warmup=50, episode_weights="/w.json"),
 ]
 
 
