@@ -1,0 +1,196 @@
+"""`python -m benchmarks.latency`: the served path against the fastest in-process figure, in one run.
+
+Interleaved in blocks so machine drift hits every path alike, back to back as a robot calls:
+
+  in process   Policy.act on one observation, the given --runtime and torch threads (what `geact bench`
+               reports as that runtime); the model lives in this process
+  POST /act    through `geact serve` (same preset, runtime and threads in each worker), msgpack
+  Zenoh        the robot's observation put / action subscription through the same stack
+  /act+future  POST /act with return_future: the chunk's latency, its frames fetched on another thread
+               (as the console does) while the next call goes out
+
+then --robots robots at once (POST /act, one thread each): throughput against one robot, p90. Each
+served reply's timing_ms splits a call into per-stage compute, queue (waiting for the worker) and
+hop (Zenoh + serialization); the table prints their medians. The ratios come last: served / in
+process (the target <= 1.3x) and futures on / off (<= 1.10x). Never while a training job runs.
+
+    python -m benchmarks.latency --preset small --runtime default --threads 2 --calls 30
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import httpx
+
+from geact_proto import ActionChunk, packb, unpackb
+from geact_proto.client import ZenohPolicyClient
+
+from benchmarks.soak.server import ServerUnderTest
+from services.launcher import ServeSettings
+
+HEADERS = {"content-type": "application/msgpack", "accept": "application/msgpack"}
+
+
+def _p(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    return round(xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))], 1)
+
+
+class Paths:
+    """One callable per path; each returns the reply's timing_ms (or {} in process)."""
+
+    def __init__(self, preset: str, runtime: str, threads: int, stack: ServerUnderTest):
+        import torch
+
+        from geact_server.bench import synthetic_observation
+        from geact_server.policy import Policy
+
+        torch.set_num_threads(threads)
+        self.obs = synthetic_observation()
+        self.policy = Policy.from_preset(preset).set_runtime(runtime)
+        self.http = httpx.Client(timeout=120)
+        self.url = stack.url
+        body = {**self.obs.to_wire(), "robot_id": "bench"}  # POST /act's body is the observation itself
+        self.body = packb(body)
+        self.body_future = packb({**body, "return_future": True})
+        self.zenoh = ZenohPolicyClient(stack.endpoint, timeout=120.0, robot_id="bench-z")
+
+    def inprocess(self) -> dict:
+        self.policy.act(self.obs)
+        return {}
+
+    def _post(self, body: bytes) -> ActionChunk:
+        r = self.http.post(f"{self.url}/act", content=body, headers=HEADERS)
+        r.raise_for_status()
+        return ActionChunk.from_wire(unpackb(r.content, field="chunk"))
+
+    def act(self) -> dict:
+        return dict(self._post(self.body).timing_ms)
+
+    def act_future(self) -> dict:
+        """The chunk's latency only: its frames are decoded after it and fetched on another thread (as
+        the console does), so the next call meets that decode on the svp worker, as a robot would."""
+        chunk = self._post(self.body_future)
+        threading.Thread(target=self._fetch, args=(chunk.chunk_id,), daemon=True).start()
+        return dict(chunk.timing_ms)
+
+    def _fetch(self, chunk_id: str) -> None:
+        with httpx.Client(timeout=120) as c:
+            c.get(f"{self.url}/futures/{chunk_id}", params={"wait_s": 60}, headers={"accept": "application/msgpack"})
+
+    def zenoh_act(self) -> dict:
+        return dict(self.zenoh.act(self.obs).timing_ms)
+
+    def close(self) -> None:
+        self.http.close()
+        self.zenoh.close()
+
+
+def robots_at_once(url: str, body: bytes, robots: int, calls: int) -> dict:
+    lat: list[float] = []
+    lock = threading.Lock()
+    go = threading.Barrier(robots)
+
+    def robot() -> None:
+        with httpx.Client(timeout=120) as c:
+            go.wait()
+            for _ in range(calls):
+                t = time.perf_counter()
+                c.post(f"{url}/act", content=body, headers=HEADERS).raise_for_status()
+                with lock:
+                    lat.append((time.perf_counter() - t) * 1e3)
+
+    threads = [threading.Thread(target=robot) for _ in range(robots)]
+    t0 = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0
+    return {"robots": robots, "calls": len(lat), "calls_per_s": round(len(lat) / wall, 2),
+            "p50_ms": _p(lat, 0.5), "p90_ms": _p(lat, 0.9)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.latency", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="small")
+    ap.add_argument("--runtime", default="default", help="geact_server/runtime.py: eager, default, compiled, ...")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads, in process and per worker")
+    ap.add_argument("--calls", type=int, default=30, help="timed calls per path (after 3 warm-up calls)")
+    ap.add_argument("--block", type=int, default=5)
+    ap.add_argument("--robots", type=int, default=8)
+    ap.add_argument("--out", default=None, help="also write the figures here (JSON)")
+    a = ap.parse_args(argv)
+    stack = ServerUnderTest(ServeSettings(preset=a.preset, runtime=a.runtime, torch_threads=a.threads))
+    times: dict[str, list[float]] = defaultdict(list)
+    parts: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    try:
+        stack.start()
+        stack.wait_ready()
+        paths = Paths(a.preset, a.runtime, a.threads, stack)
+        calls = {"in process": paths.inprocess, "POST /act": paths.act, "Zenoh": paths.zenoh_act,
+                 "POST /act + future": paths.act_future}
+        for fn in calls.values():
+            for _ in range(3):
+                fn()
+        done = 0
+        while done < a.calls:
+            n = min(a.block, a.calls - done)
+            for name, fn in calls.items():
+                for _ in range(n):
+                    t = time.perf_counter()
+                    timing = fn()
+                    times[name].append((time.perf_counter() - t) * 1e3)
+                    for k, v in timing.items():
+                        parts[name][k].append(float(v))
+            done += n
+            print(f"latency: {done}/{a.calls} calls per path", file=sys.stderr, flush=True)
+        one = robots_at_once(stack.url, paths.body, 1, a.calls)
+        many = robots_at_once(stack.url, paths.body, a.robots, max(2, a.calls // 2))
+        paths.close()
+    finally:
+        try:
+            stack.sigterm()
+        except Exception:
+            stack.kill_everything()
+    rows = {k: {"p50_ms": _p(v, 0.5), "p90_ms": _p(v, 0.9), "n": len(v)} for k, v in times.items()}
+    print(f"\n{a.preset} preset, runtime {a.runtime}, {a.threads} torch threads in process and per worker\n")
+    print("| path | p50 (ms) | p90 (ms) |\n|---|---:|---:|")
+    for k, r in rows.items():
+        print(f"| {k} | {r['p50_ms']} | {r['p90_ms']} |")
+    keys = sorted({k for v in parts.values() for k in v if k != "total"})
+    print("\nmedian timing_ms of the served replies (compute per stage; .queue: waiting for the worker; "
+          ".hop: Zenoh + serialization)\n")
+    print("| part | " + " | ".join(k for k in parts) + " |\n|---|" + "---:|" * len(parts))
+    for k in keys:
+        cells = [f"{statistics.median(parts[p][k]):.1f}" if parts[p].get(k) else "-" for p in parts]
+        print(f"| {k} | " + " | ".join(cells) + " |")
+    print(f"\n| robots at once | calls/s | p50 (ms) | p90 (ms) |\n|---:|---:|---:|---:|\n"
+          f"| 1 | {one['calls_per_s']} | {one['p50_ms']} | {one['p90_ms']} |\n"
+          f"| {a.robots} | {many['calls_per_s']} | {many['p50_ms']} | {many['p90_ms']} |")
+    base = rows["in process"]["p50_ms"]
+    ratios = {"POST /act / in process": rows["POST /act"]["p50_ms"] / base,
+              "Zenoh / in process": rows["Zenoh"]["p50_ms"] / base,
+              "futures on / off (POST /act)": rows["POST /act + future"]["p50_ms"] / rows["POST /act"]["p50_ms"],
+              f"{a.robots} robots / 1 robot throughput": many["calls_per_s"] / one["calls_per_s"]}
+    print("\n" + "; ".join(f"{k} {v:.2f}x" for k, v in ratios.items()))
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps({"args": vars(a), "paths": rows, "robots": [one, many],
+                                           "ratios": {k: round(v, 3) for k, v in ratios.items()},
+                                           "parts": {p: {k: round(statistics.median(v), 2) for k, v in d.items()}
+                                                     for p, d in parts.items()}}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
