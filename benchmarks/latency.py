@@ -62,6 +62,7 @@ class Paths:
         self.body = packb(body)
         self.body_future = packb({**body, "return_future": True})
         self.zenoh = ZenohPolicyClient(stack.endpoint, timeout=120.0, robot_id="bench-z")
+        self.fetches: list[threading.Thread] = []
 
     def inprocess(self) -> dict:
         self.policy.act(self.obs)
@@ -79,8 +80,16 @@ class Paths:
         """The chunk's latency only: its frames are decoded after it and fetched on another thread (as
         the console does), so the next call meets that decode on the svp worker, as a robot would."""
         chunk = self._post(self.body_future)
-        threading.Thread(target=self._fetch, args=(chunk.chunk_id,), daemon=True).start()
+        t = threading.Thread(target=self._fetch, args=(chunk.chunk_id,), daemon=True)
+        t.start()
+        self.fetches.append(t)
         return dict(chunk.timing_ms)
+
+    def settle(self) -> None:
+        """Wait for the frames still being decoded, so the next path's block does not pay for them."""
+        for t in self.fetches:
+            t.join()
+        self.fetches.clear()
 
     def _fetch(self, chunk_id: str) -> None:
         with httpx.Client(timeout=120) as c:
@@ -142,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         for fn in calls.values():
             for _ in range(3):
                 fn()
+            paths.settle()
         done = 0
         while done < a.calls:
             n = min(a.block, a.calls - done)
@@ -152,6 +162,7 @@ def main(argv: list[str] | None = None) -> int:
                     times[name].append((time.perf_counter() - t) * 1e3)
                     for k, v in timing.items():
                         parts[name][k].append(float(v))
+                paths.settle()
             done += n
             print(f"latency: {done}/{a.calls} calls per path", file=sys.stderr, flush=True)
         one = robots_at_once(stack.url, paths.body, 1, a.calls)

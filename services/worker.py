@@ -201,7 +201,11 @@ class Worker:
                 log.exception("stage %s: request check failed", stage.value)
                 self._error(query, e, stage)
                 continue
-            batcher = self.side_batcher if stage in OFF_ACTION_PATH and self.side_batcher else self.batcher
+            # `is not None`, not truthiness: a Batcher has __len__, so an empty side queue is falsy, and
+            # every decode went to the action path's queue (found by benchmarks/latency.py: a call with
+            # futures waited ~330 ms for the previous call's decode before its encode started)
+            side = stage in OFF_ACTION_PATH and self.side_batcher is not None
+            batcher = self.side_batcher if side else self.batcher
             if batcher.closed:  # only after a receiver outlived the drain timeout
                 closing = StageUnavailable(f"worker {self.worker_id} is shutting down", stage=stage.value)
                 self._error(query, closing, stage)
@@ -215,8 +219,7 @@ class Worker:
     def _compute(self, batcher: Batcher, nice: int = 0) -> None:
         if nice and sys.platform == "linux":
             # Linux niceness is per thread: the decode thread yields the cores to the action path
-            # (the benchmarks/futures_latency.py steps on 2 cores: futures cost a chunk +10-20% at
-            # equal priority, +4-11% at nice 19; runs of 8-24 calls, so the gap is near their noise).
+            # (docs/serving.md, "Predicted frames": benchmarks/latency.py's futures on / off ratio).
             try:
                 os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
             except OSError:

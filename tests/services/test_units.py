@@ -167,3 +167,35 @@ def test_replicas_parse_and_register():
     assert res.exit_code == 0 and all(c in res.output for c in ("serve", "worker", "gateway"))
     res = CliRunner().invoke(app, ["worker", "idm"])  # neither --preset nor --checkpoint
     assert res.exit_code != 0
+
+
+def test_a_decode_goes_to_the_side_queue_even_when_that_queue_is_empty(debug_policy):
+    """The svp worker's decodes (off the action path) have their own queue and compute thread. The
+    routing once tested the side Batcher's truthiness, and an empty Batcher (it has __len__) is falsy,
+    so every decode landed in the action path's queue and the next call's encode waited behind it
+    (~330 ms, benchmarks/latency.py)."""
+    from geact_proto import DecodeRequest, EncodeRequest, Stage
+
+    from services.worker import Worker, WorkerSettings
+
+    w = Worker(WorkerSettings(kind="svp", preset="debug", worker_id="q"), policy=debug_policy)
+    cfg = debug_policy.cfg.coae
+
+    class Query:
+        def __init__(self, req):
+            self.payload, self.key_expr = type("P", (), {"to_bytes": lambda _s: req.packb()})(), "k"
+
+    class Channel:
+        def __init__(self, items):
+            self.items = list(items)
+
+        def recv(self):
+            if not self.items:
+                raise RuntimeError("closed")
+            return self.items.pop(0)
+
+    lat = np.zeros((1, 3, 6, cfg.tokens_per_frame, cfg.latent_channels), np.float32)
+    w._receive(Channel([Query(DecodeRequest(latents=lat))]), Stage.DECODE)
+    assert (len(w.side_batcher), len(w.batcher)) == (1, 0)
+    w._receive(Channel([Query(EncodeRequest(images=np.zeros((3, 256, 384, 3), np.uint8)))]), Stage.ENCODE)
+    assert (len(w.side_batcher), len(w.batcher)) == (1, 1)
