@@ -148,6 +148,9 @@ def main(argv: list[str] | None = None) -> int:
         paths = Paths(a.preset, a.runtime, a.threads, stack)
         calls = {"in process": paths.inprocess, "POST /act": paths.act, "Zenoh": paths.zenoh_act,
                  "POST /act + future": paths.act_future}
+        t = time.perf_counter()
+        paths.act()  # the stack's first request: the workers warmed up before declaring themselves live
+        first = round((time.perf_counter() - t) * 1e3, 1)
         for fn in calls.values():
             for _ in range(3):
                 fn()
@@ -188,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n| robots at once | calls/s | p50 (ms) | p90 (ms) |\n|---:|---:|---:|---:|\n"
           f"| 1 | {one['calls_per_s']} | {one['p50_ms']} | {one['p90_ms']} |\n"
           f"| {a.robots} | {many['calls_per_s']} | {many['p50_ms']} | {many['p90_ms']} |")
+    print(f"\nthe stack's first POST /act after /readyz: {first} ms (steady p50 {rows['POST /act']['p50_ms']} ms)")
     base = rows["in process"]["p50_ms"]
     ratios = {"POST /act / in process": rows["POST /act"]["p50_ms"] / base,
               "Zenoh / in process": rows["Zenoh"]["p50_ms"] / base,
@@ -196,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     print("\n" + "; ".join(f"{k} {v:.2f}x" for k, v in ratios.items()))
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps({"args": vars(a), "paths": rows, "robots": [one, many],
+        Path(a.out).write_text(json.dumps({"args": vars(a), "paths": rows, "robots": [one, many], "first_ms": first,
                                            "ratios": {k: round(v, 3) for k, v in ratios.items()},
                                            "parts": {p: {k: round(statistics.median(v), 2) for k, v in d.items()}
                                                      for p, d in parts.items()}}, indent=1))

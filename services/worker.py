@@ -67,10 +67,12 @@ def load_policy(settings: WorkerSettings):
     # before warm_up: a compiled runtime compiles the graphs of the dtype it will serve
     cast = AUTOCAST_DTYPES[settings.dtype]
     policy.autocast_dtype = getattr(torch, cast) if cast else None
+    # Every runtime warms up before the liveliness token, so no robot's first request pays for it: a
+    # compiled one compiles here (inside a request it would outlast the stage timeout), the others
+    # allocate their buffers and caches (benchmarks/latency.py prints the first served call).
     if policy.runtime.compile:
-        # Compile now, before the liveliness token: inside a request it would outlast the stage timeout.
         log.info("%s: compiling (runtime %s) ...", settings.kind, settings.runtime)
-        log.info("%s: compiled in %.1f s", settings.kind, policy.warm_up())
+    log.info("%s: warmed up in %.1f s (runtime %s)", settings.kind, policy.warm_up(), settings.runtime)
     return policy
 
 

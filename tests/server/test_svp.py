@@ -147,6 +147,9 @@ def test_time_sampling_follows_appendix():
     assert torch.isclose(shift_time(torch.tensor(0.5), 2.7), torch.tensor(2.7 * 0.5 / (1 + 1.7 * 0.5)))
 
 
+# ~25 s: make test stays under CI's 15 minutes; CI runs it right after (make test-slow), and
+# test_training.py::test_phase_loss_falls[svp] keeps a short training check in make test.
+@pytest.mark.slow
 def test_svp_overfits_a_fixed_batch():
     cfg = dataclasses.replace(TINY, latent_grid=(2, 3))  # fewer tokens: the same code path, 4x cheaper
     torch.manual_seed(0)
