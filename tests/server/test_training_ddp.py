@@ -124,6 +124,9 @@ def _zero1_rank(rank: int, world: int, port: int, ds: str, out: str) -> None:
     _in_group(rank, world, port, lambda: _stepped(ds, out, batch=1, zero1=True)[1], out)
 
 
+# ~12 s: in make test-slow, which CI runs right after make test (kept under CI's 15 minutes);
+# test_ddp_grads_equal_single_process[idm] keeps a DDP check in make test.
+@pytest.mark.slow
 def test_zero1_steps_equal_single_process_adamw(tmp_path):
     """ZeRO-1 shards AdamW's state across ranks, each rank steps its shard and broadcasts it; the
     parameters of both ranks must equal plain AdamW steps of one process on the same global batch."""
