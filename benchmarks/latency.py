@@ -30,7 +30,7 @@ from pathlib import Path
 
 import httpx
 
-from geact_proto import ActionChunk, packb, unpackb
+from geact_proto import ActionChunk, packb, percentiles, unpackb
 from geact_proto.client import ZenohPolicyClient
 
 from benchmarks.soak.server import ServerUnderTest
@@ -39,9 +39,9 @@ from services.launcher import ServeSettings
 HEADERS = {"content-type": "application/msgpack", "accept": "application/msgpack"}
 
 
-def _p(xs: list[float], q: float) -> float:
-    xs = sorted(xs)
-    return round(xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))], 1)
+def _row(xs: list[float]) -> dict:
+    q = percentiles(xs, digits=1)
+    return {"p50_ms": q["p50"], "p90_ms": q["p90"], "n": len(xs)}
 
 
 class Paths:
@@ -124,8 +124,7 @@ def robots_at_once(url: str, body: bytes, robots: int, calls: int) -> dict:
     for t in threads:
         t.join()
     wall = time.perf_counter() - t0
-    return {"robots": robots, "calls": len(lat), "calls_per_s": round(len(lat) / wall, 2),
-            "p50_ms": _p(lat, 0.5), "p90_ms": _p(lat, 0.9)}
+    return {"robots": robots, "calls": len(lat), "calls_per_s": round(len(lat) / wall, 2), **_row(lat)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -172,11 +171,8 @@ def main(argv: list[str] | None = None) -> int:
         many = robots_at_once(stack.url, paths.body, a.robots, max(2, a.calls // 2))
         paths.close()
     finally:
-        try:
-            stack.sigterm()
-        except Exception:
-            stack.kill_everything()
-    rows = {k: {"p50_ms": _p(v, 0.5), "p90_ms": _p(v, 0.9), "n": len(v)} for k, v in times.items()}
+        stack.stop()
+    rows = {k: _row(v) for k, v in times.items()}
     print(f"\n{a.preset} preset, runtime {a.runtime}, {a.threads} torch threads in process and per worker\n")
     print("| path | p50 (ms) | p90 (ms) |\n|---|---:|---:|")
     for k, r in rows.items():

@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
+
+from geact_proto import percentiles
 
 from benchmarks.soak.server import ServerUnderTest
 from services.launcher import ServeSettings, free_port
@@ -74,10 +75,9 @@ def run_clients(port: int, clients: int, calls: int) -> dict:
     wall = time.perf_counter() - t0
     for c in conns:
         c._ws.close()
-    lat.sort()
+    q = percentiles(lat, digits=1)
     return {"clients": clients, "calls": len(lat), "errors": errors, "wall_s": round(wall, 2),
-            "calls_per_s": round(len(lat) / wall, 2), "p50_ms": round(statistics.median(lat), 1),
-            "p90_ms": round(lat[int(0.9 * (len(lat) - 1))], 1)}
+            "calls_per_s": round(len(lat) / wall, 2), "p50_ms": q["p50"], "p90_ms": q["p90"]}
 
 
 def bad_observations(port: int, clients: int) -> list[str]:
@@ -114,10 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         many = run_clients(port, a.clients, a.calls)
         said = bad_observations(port, a.clients)
     finally:
-        try:
-            stack.sigterm()
-        except Exception:
-            stack.kill_everything()
+        stack.stop()
     ratio = many["calls_per_s"] / one["calls_per_s"]
     tracebacks = sum("Traceback" in s or 'File "' in s for s in said)
     print("| clients | calls | calls/s | p50 (ms) | p90 (ms) | errors |\n|---:|---:|---:|---:|---:|---:|")

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import tempfile
 import time
@@ -22,17 +21,13 @@ from pathlib import Path
 
 import httpx
 
+from geact_proto import percentiles
 from geact_proto.client import HttpPolicyClient, ZenohPolicyClient
 
 from benchmarks.secure_bus.attacks import markdown, observation, run_attacks
 from benchmarks.soak.server import ServerUnderTest
 from services.certs import CertsSettings, make_profile
 from services.launcher import ServeSettings
-
-
-def _pct(xs: list[float], q: float) -> float:
-    xs = sorted(xs)
-    return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -82,12 +77,9 @@ def main(argv: list[str] | None = None) -> int:
         attacks = run_attacks(profile["dir"], sec.endpoint, lambda: httpx.get(f"{sec.url}/readyz", timeout=5).json())
     finally:
         for s in stacks.values():
-            try:
-                s.sigterm()
-            except Exception:
-                s.kill_everything()
-    rows = {f"{s} {p}": {"p50_ms": round(statistics.median(v), 1), "p90_ms": round(_pct(v, 0.9), 1), "n": len(v)}
-            for (s, p), v in times.items()}
+            s.stop()
+    rows = {f"{s} {p}": {"p50_ms": q["p50"], "p90_ms": q["p90"], "n": len(v)}
+            for (s, p), v in times.items() for q in [percentiles(v, digits=1)]}
     ratios = {p: round(rows[f"secured {p}"]["p50_ms"] / rows[f"open {p}"]["p50_ms"], 3) for p in ("http", "zenoh")}
     print("\n| path | open p50 / p90 (ms) | secured p50 / p90 (ms) | secured / open p50 |\n|---|---:|---:|---:|")
     for p, label in (("http", "POST /act"), ("zenoh", "Zenoh observation path")):

@@ -311,6 +311,14 @@ class ServerUnderTest:
             out[p.name] = round(time.monotonic() - t0, 2)
         return out
 
+    def stop(self) -> None:
+        """The benchmarks' shutdown: SIGTERM and watch the tree go (sigterm), SIGKILL what is left
+        if that fails."""
+        try:
+            self.sigterm()
+        except Exception:
+            self.kill_everything()
+
     def kill_everything(self) -> None:
         """Last resort (finally): SIGKILL whatever of the stack is left."""
         self._spawner.close()
