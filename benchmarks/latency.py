@@ -4,17 +4,21 @@ Interleaved in blocks so machine drift hits every path alike, back to back as a 
 
   in process   Policy.act on one observation, the given --runtime and torch threads (what `geact bench`
                reports as that runtime); the model lives in this process
-  POST /act    through `geact serve` (same preset, runtime and threads in each worker), msgpack
+  POST /act    through `geact serve` (same preset and runtime; --worker-threads per worker), msgpack
   Zenoh        the robot's observation put / action subscription through the same stack
   /act+future  POST /act with return_future: the chunk's latency, its frames fetched on another thread
                (as the console does) while the next call goes out
 
-then --robots robots at once (POST /act, one thread each): throughput against one robot, p90. Each
+The in-process path is also timed once before the stack starts, and every block records how many
+CPU cores the stack's processes kept busy meanwhile: if the interleaved in-process row is slower
+than the one before the stack, that column says whether the stack is what it pays for.
+
+Then --robots robots at once (POST /act, one thread each): throughput against one robot, p90. Each
 served reply's timing_ms splits a call into per-stage compute, queue (waiting for the worker) and
 hop (Zenoh + serialization); the table prints their medians. The ratios come last: served / in
 process (the target <= 1.3x) and futures on / off (<= 1.10x). Never while a training job runs.
 
-    python -m benchmarks.latency --preset small --runtime default --threads 2 --calls 30
+    python -m benchmarks.latency --preset small --runtime default --threads 2 --worker-threads auto --calls 30
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from geact_proto import ActionChunk, packb, percentiles, unpackb
 from geact_proto.client import ZenohPolicyClient
 
 from benchmarks.soak.server import ServerUnderTest
-from services.launcher import ServeSettings
+from services.launcher import ServeSettings, parse_threads, replicas_text
 
 HEADERS = {"content-type": "application/msgpack", "accept": "application/msgpack"}
 
@@ -63,6 +67,22 @@ class Paths:
         self.body_future = packb({**body, "return_future": True})
         self.zenoh = ZenohPolicyClient(stack.endpoint, timeout=120.0, robot_id="bench-z")
         self.fetches: list[threading.Thread] = []
+
+    @staticmethod
+    def alone(preset: str, runtime: str, threads: int, calls: int) -> list[float]:
+        """Policy.act latencies (ms) with nothing else running: before the stack starts."""
+        import torch
+
+        from geact_server.bench import synthetic_observation
+        from geact_server.policy import Policy
+
+        torch.set_num_threads(threads)
+        obs, policy, out = synthetic_observation(), Policy.from_preset(preset).set_runtime(runtime), []
+        for _ in range(calls):
+            t = time.perf_counter()
+            policy.act(obs)
+            out.append((time.perf_counter() - t) * 1e3)
+        return out
 
     def inprocess(self) -> dict:
         self.policy.act(self.obs)
@@ -103,6 +123,23 @@ class Paths:
         self.zenoh.close()
 
 
+def stack_cpu_s(stack: ServerUnderTest) -> float:
+    """CPU seconds (user + system) the stack's processes have used so far: read around each block, it
+    says how much the stack computes while the in-process path runs (idle workers should not)."""
+    import psutil
+
+    from benchmarks.soak.server import tree
+
+    total = 0.0
+    for pid in [stack.launcher.pid, *tree(stack.launcher.pid)]:
+        try:
+            t = psutil.Process(pid).cpu_times()
+            total += t.user + t.system
+        except psutil.Error:  # a child that exited between listing and reading
+            pass
+    return total
+
+
 def robots_at_once(url: str, body: bytes, robots: int, calls: int) -> dict:
     lat: list[float] = []
     lock = threading.Lock()
@@ -132,15 +169,21 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="small")
     ap.add_argument("--runtime", default="default", help="geact_server/runtime.py: eager, default, compiled, ...")
-    ap.add_argument("--threads", type=int, default=2, help="torch threads, in process and per worker")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads in process")
+    ap.add_argument("--worker-threads", default="auto", help="`geact serve --torch-threads`: auto, N or kind=N,...")
     ap.add_argument("--calls", type=int, default=30, help="timed calls per path (after 3 warm-up calls)")
     ap.add_argument("--block", type=int, default=5)
     ap.add_argument("--robots", type=int, default=8)
     ap.add_argument("--out", default=None, help="also write the figures here (JSON)")
     a = ap.parse_args(argv)
-    stack = ServerUnderTest(ServeSettings(preset=a.preset, runtime=a.runtime, torch_threads=a.threads))
+    stack = ServerUnderTest(ServeSettings(preset=a.preset, runtime=a.runtime,
+                                          torch_threads=parse_threads(a.worker_threads)))
     times: dict[str, list[float]] = defaultdict(list)
     parts: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    busy: dict[str, list[float]] = defaultdict(list)  # the stack's CPU cores in use during each block
+    # The in-process path once before the stack exists too: if it differs from the interleaved row, the
+    # stack's processes (not the model) are what the in-process figure pays for.
+    alone = Paths.alone(a.preset, a.runtime, a.threads, 3 + a.calls)[3:]
     try:
         stack.start()
         stack.wait_ready()
@@ -148,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         calls = {"in process": paths.inprocess, "POST /act": paths.act, "Zenoh": paths.zenoh_act,
                  "POST /act + future": paths.act_future}
         t = time.perf_counter()
-        paths.act()  # the stack's first request: the workers warmed up before declaring themselves live
+        first_parts = paths.act()  # the stack's first request: the workers warmed up before declaring themselves live
         first = round((time.perf_counter() - t) * 1e3, 1)
         for fn in calls.values():
             for _ in range(3):
@@ -158,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         while done < a.calls:
             n = min(a.block, a.calls - done)
             for name, fn in calls.items():
+                cpu0, wall0 = stack_cpu_s(stack), time.perf_counter()
                 for _ in range(n):
                     t = time.perf_counter()
                     timing = fn()
@@ -165,6 +209,7 @@ def main(argv: list[str] | None = None) -> int:
                     for k, v in timing.items():
                         parts[name][k].append(float(v))
                 paths.settle()
+                busy[name].append((stack_cpu_s(stack) - cpu0) / (time.perf_counter() - wall0))
             done += n
             print(f"latency: {done}/{a.calls} calls per path", file=sys.stderr, flush=True)
         one = robots_at_once(stack.url, paths.body, 1, a.calls)
@@ -172,11 +217,13 @@ def main(argv: list[str] | None = None) -> int:
         paths.close()
     finally:
         stack.stop()
-    rows = {k: _row(v) for k, v in times.items()}
-    print(f"\n{a.preset} preset, runtime {a.runtime}, {a.threads} torch threads in process and per worker\n")
-    print("| path | p50 (ms) | p90 (ms) |\n|---|---:|---:|")
+    rows = {"in process, before the stack started": {**_row(alone), "stack_cores": 0.0},
+            **{k: {**_row(v), "stack_cores": round(statistics.median(busy[k]), 2)} for k, v in times.items()}}
+    print(f"\n{a.preset} preset, runtime {a.runtime}, {a.threads} torch threads in process, per worker "
+          f"{replicas_text(stack.serve.torch_threads)}\n")
+    print("| path | p50 (ms) | p90 (ms) | stack's CPU cores busy (median over blocks) |\n|---|---:|---:|---:|")
     for k, r in rows.items():
-        print(f"| {k} | {r['p50_ms']} | {r['p90_ms']} |")
+        print(f"| {k} | {r['p50_ms']} | {r['p90_ms']} | {r['stack_cores']} |")
     keys = sorted({k for v in parts.values() for k in v if k != "total"})
     print("\nmedian timing_ms of the served replies (compute per stage; .queue: waiting for the worker; "
           ".hop: Zenoh + serialization)\n")
@@ -187,7 +234,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n| robots at once | calls/s | p50 (ms) | p90 (ms) |\n|---:|---:|---:|---:|\n"
           f"| 1 | {one['calls_per_s']} | {one['p50_ms']} | {one['p90_ms']} |\n"
           f"| {a.robots} | {many['calls_per_s']} | {many['p50_ms']} | {many['p90_ms']} |")
-    print(f"\nthe stack's first POST /act after /readyz: {first} ms (steady p50 {rows['POST /act']['p50_ms']} ms)")
+    print(f"\nthe stack's first POST /act after /readyz: {first} ms (steady p50 {rows['POST /act']['p50_ms']} ms); "
+          "its timing_ms against the steady medians: " + ", ".join(
+              f"{k} {v:.0f} ({statistics.median(parts['POST /act'][k]):.0f})" for k, v in first_parts.items()
+              if parts["POST /act"].get(k)))
     base = rows["in process"]["p50_ms"]
     ratios = {"POST /act / in process": rows["POST /act"]["p50_ms"] / base,
               "Zenoh / in process": rows["Zenoh"]["p50_ms"] / base,
@@ -197,6 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps({"args": vars(a), "paths": rows, "robots": [one, many], "first_ms": first,
+                                           "first_timing_ms": first_parts,
                                            "ratios": {k: round(v, 3) for k, v in ratios.items()},
                                            "parts": {p: {k: round(statistics.median(v), 2) for k, v in d.items()}
                                                      for p, d in parts.items()}}, indent=1))

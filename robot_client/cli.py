@@ -75,6 +75,8 @@ def simulate(task: str = typer.Option(..., "--task", help="a name from `robot_cl
                                                     "holds) before the reply applies; auto: each call's latency / "
                                                     "dt, rounded up [default: the real delay, paced]"),
              max_guidance: float = typer.Option(5.0, help="rtc: the guidance weight's clip beta (0: plain sampling)"),
+             rtc_jacobian: str = typer.Option("identity", help="rtc: the guidance's Jacobian, identity (no backward "
+                                              "pass; pins the frozen rows on the shipped model) or vjp (the paper's)"),
              execute_n: int | None = typer.Option(None, help="override the chunk's execute_n"),
              timeout: float = typer.Option(10.0, help="seconds per HTTP call"),
              token: str | None = typer.Option(None, envvar="GEACT_API_TOKEN"),
@@ -95,7 +97,7 @@ def simulate(task: str = typer.Option(..., "--task", help="a name from `robot_cl
     try:
         get_task(task)
         loop = LoopConfig(async_mode=async_mode, execution=execution, delay_steps=parse_delay(delay_steps),
-                          max_guidance=max_guidance, execute_n=execute_n)
+                          max_guidance=max_guidance, rtc_jacobian=rtc_jacobian, execute_n=execute_n)
         policy = choose_policy(policy, server, zenoh, openpi)
         cfg = RunConfig(task=task, policy=policy, server=server or DEFAULT_SERVER, zenoh=zenoh, secure=secure,
                         openpi=openpi,

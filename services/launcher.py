@@ -77,6 +77,38 @@ def replicas_text(replicas: dict[str, int]) -> str:
     return ",".join(f"{kind}={n}" for kind, n in replicas.items())
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask, what a container's cpuset leaves)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def auto_threads(cores: int | None = None) -> dict[str, int]:
+    """Torch threads per worker kind when --torch-threads is not given (docs/serving.md, "Threads").
+
+    A request's stages run one after another, except grounding beside encode (the gateway sends both
+    at once): so the svp worker (encode, plan) and the idm worker each get every core, and grounding,
+    which overlaps encode, half of them. Measured on the small preset by benchmarks.latency."""
+    n = usable_cores() if cores is None else cores
+    return {"grounding": max(1, n // 2), "svp": n, "idm": n}
+
+
+def parse_threads(text: str) -> dict[str, int]:
+    """'auto' -> auto_threads(); '2' -> 2 for every kind; 'svp=2,idm=2' -> those, auto for the rest."""
+    text = (text or "").strip()
+    if text.isdigit():
+        if int(text) < 1:
+            raise ValueError(f"--torch-threads: expected N >= 1, 'auto' or kind=N,..., got {text!r}")
+        return {k: int(text) for k in WORKER_KINDS}
+    out = auto_threads()
+    for part in (p.strip() for p in text.split(",") if p.strip() and p.strip() != "auto"):
+        kind, _, n = part.partition("=")
+        if kind not in WORKER_KINDS or not n.isdigit() or int(n) < 1:
+            raise ValueError(f"--torch-threads: expected 'auto', N >= 1 or kind=N,... with kind in "
+                             f"{list(WORKER_KINDS)} and N >= 1, got {part!r}")
+        out[kind] = int(n)
+    return out
+
+
 @dataclass(frozen=True)
 class ServeSettings:
     """`geact serve`'s command line is these fields (tyro, geact_server/tyro_cli.py: type, default,
@@ -97,8 +129,10 @@ class ServeSettings:
     replicas: Annotated[dict[str, int], text_form(parse_replicas, replicas_text, metavar="KIND=N,...")] = field(
         default_factory=lambda: parse_replicas(""))
     """replicas per worker kind, e.g. svp=2,idm=2"""
-    torch_threads: Annotated[int, bounded(int, lo=1)] = 1
-    """torch threads per worker process"""
+    torch_threads: Annotated[dict[str, int], text_form(parse_threads, replicas_text, metavar="auto|N|KIND=N,...")] = \
+        field(default_factory=auto_threads)
+    """torch threads per worker kind: auto (svp and idm every core, grounding half: the stages run one after
+    another), N for every kind, or e.g. svp=2,idm=2"""
     runtime: Annotated[str, arg(help=f"how workers run the model: {RUNTIME_HELP}")] = "default"
     dtype: Annotated[str, one_of(AUTOCAST_DTYPES), arg(help=f"workers' {DTYPE_HELP}")] = "fp32"
     batch: BatchSettings = field(default_factory=BatchSettings)
@@ -127,6 +161,8 @@ class ServeSettings:
     def __post_init__(self) -> None:
         if self.preset is not None and self.checkpoint is not None:
             raise ValueError("serve: give one of --preset or --checkpoint, not both")
+        if isinstance(self.torch_threads, int):  # ServeSettings(torch_threads=2): every kind
+            object.__setattr__(self, "torch_threads", parse_threads(str(self.torch_threads)))
         if self.secure is not None:  # checked before any child starts: a bad profile names its file now
             secured(ZenohSettings(listen=split_endpoints(self.zenoh_listen)), self.secure, GATEWAY)
 
@@ -143,9 +179,8 @@ def gateway_settings(s: ServeSettings, instance_id: str | None = None) -> Gatewa
 def worker_settings(s: ServeSettings, kind: str, metrics_port: int | None = None) -> WorkerSettings:
     """A worker `geact serve` starts: connected to the gateway's endpoint, serving --preset or --checkpoint."""
     return WorkerSettings(kind=kind, zenoh=ZenohSettings(connect=split_endpoints(s.zenoh_listen)), preset=s.preset,
-                          checkpoint=s.checkpoint, batch=s.batch,
-                          torch_threads=s.torch_threads, runtime=s.runtime, dtype=s.dtype, metrics_port=metrics_port,
-                          secure=s.secure)
+                          checkpoint=s.checkpoint, batch=s.batch, torch_threads=s.torch_threads[kind],
+                          runtime=s.runtime, dtype=s.dtype, metrics_port=metrics_port, secure=s.secure)
 
 
 class Stack:

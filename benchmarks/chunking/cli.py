@@ -37,6 +37,8 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--executions", default="sync,async,blend,rtc", help="execution modes (default all four)")
     ap.add_argument("--delays", type=_ints, default=(0, 3, 6, 10), help="delays D in control steps (default 0,3,6,10)")
     ap.add_argument("--max-guidance", type=float, default=5.0, help="rtc's beta (default 5)")
+    ap.add_argument("--rtc-jacobian", default="identity,vjp",
+                    help="rtc's guidance Jacobian(s): one row per value (default identity,vjp)")
     ap.add_argument("--max-steps", type=int, default=None, help="cut every episode at this many steps")
     ap.add_argument("--no-expert", action="store_true", help="skip the scripted expert's reference rows")
     ap.add_argument("--torch-threads", type=int, default=1)
@@ -54,6 +56,7 @@ def main(argv=None) -> int:
                            seed=a.seed, tasks=tuple(a.task),
                            executions=tuple(x.strip() for x in a.executions.split(",") if x.strip()),
                            delays=a.delays, max_guidance=a.max_guidance, max_steps=a.max_steps,
+                           rtc_jacobians=tuple(x.strip() for x in a.rtc_jacobian.split(",") if x.strip()),
                            expert=not a.no_expert, torch_threads=a.torch_threads)
     except ValueError as e:
         print(f"python -m benchmarks.chunking: {e}", file=sys.stderr)

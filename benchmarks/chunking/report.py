@@ -18,8 +18,8 @@ def markdown(doc: dict) -> str:
         lines.append(f"| {c['policy']} | {c['execution']} | {c['delay']} | {c['episodes']} | {c['success']:.0%} | "
                      f"{c['max_switch_step']:.3f} | {c['mean_switch_step']:.3f} | {c['mean_jerk']:.1f} | {idm} | "
                      f"{c['calls']} |")
-    if doc.get("idm_ratio") is not None:
-        lines += ["", f"IDM stage time, guided (rtc) / plain (the other modes), medians: {doc['idm_ratio']:.2f}x."]
+    for jac, ratio in doc.get("idm_ratios", {}).items():
+        lines += ["", f"IDM stage time, rtc-{jac} / plain (the other modes), medians: {ratio:.2f}x."]
     lines += ["", "Switch steps and jerk are read from the commanded arm-joint targets (before the sim's 0.2 rad/step "
               "rate limit); the first chunk of an episode is not a switch. Sync holds still for D steps per call; "
               "the other modes keep executing the old chunk for D steps, then switch (blend: fade over 8 steps, so "
@@ -39,7 +39,7 @@ def plot(doc: dict, path: Path) -> Path:
     axes = fig.subplots(1, len(panels))
     for ax, (key, title) in zip(axes, panels, strict=True):
         for c_policy, style in (("model", "-o"), ("expert", "--x")):
-            for execution in doc["settings"]["executions"]:
+            for execution in dict.fromkeys(c["execution"] for c in doc["cells"]):  # rtc-identity, rtc-vjp, ...
                 cells = [c for c in doc["cells"] if c["policy"] == c_policy and c["execution"] == execution]
                 if cells:
                     ax.plot([c["delay"] for c in cells], [c[key] for c in cells], style,

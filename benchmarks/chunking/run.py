@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from geact_proto import DEFAULT_MAX_GUIDANCE, ActionChunk, Observation
+from geact_proto import DEFAULT_MAX_GUIDANCE, JACOBIANS, ActionChunk, Observation
 
 from benchmarks.chunking.metrics import arm_joints, mean_jerk, switch_steps
 from robot_client.control.execution import EXECUTIONS
@@ -36,6 +36,7 @@ class MatrixSettings:
     executions: tuple[str, ...] = EXECUTIONS
     delays: tuple[int, ...] = DELAYS
     max_guidance: float = DEFAULT_MAX_GUIDANCE
+    rtc_jacobians: tuple[str, ...] = JACOBIANS  # the model's rtc runs once per value (rows rtc-identity, rtc-vjp)
     max_steps: int | None = None  # cut every episode short (smoke runs); None: each task's own limit
     expert: bool = True  # also run the re-planning scripted expert, the reference
     torch_threads: int = 1
@@ -44,6 +45,8 @@ class MatrixSettings:
         unknown = [e for e in self.executions if e not in EXECUTIONS]
         if unknown:
             raise ValueError(f"--executions: expected some of {list(EXECUTIONS)}, got {unknown}")
+        if not self.rtc_jacobians or any(j not in JACOBIANS for j in self.rtc_jacobians):
+            raise ValueError(f"--rtc-jacobian: expected some of {list(JACOBIANS)}, got {list(self.rtc_jacobians)}")
         if any(not 0 <= d <= 51 for d in self.delays):
             raise ValueError(f"--delays: expected integers in [0, 51], got {list(self.delays)}")
         if self.checkpoint and self.server:
@@ -148,26 +151,35 @@ def run_matrix(s: MatrixSettings, progress: Callable[[str], None] | None = None)
     cells = []
     try:
         for label, make, render in policies:
-            for execution in s.executions:
+            # rtc once per Jacobian for the model; the expert ignores the execution state, so once
+            modes = [(e, j) for e in s.executions
+                     for j in (s.rtc_jacobians if e == "rtc" and label == "model" else s.rtc_jacobians[:1])]
+            for execution, jacobian in modes:
+                name = f"rtc-{jacobian}" if execution == "rtc" and label == "model" else execution
                 for delay in s.delays:
-                    loop = LoopConfig(execution=execution, delay_steps=delay, max_guidance=s.max_guidance)
+                    loop = LoopConfig(execution=execution, delay_steps=delay, max_guidance=s.max_guidance,
+                                      rtc_jacobian=jacobian)
                     eps = [run_episode(make, c.target, seed, loop, render, s.max_steps)
                            for c in cases for seed in seeds]
-                    cells.append(_cell(label, execution, delay, eps))
+                    cells.append(_cell(label, name, delay, eps))
                     if progress:
                         progress(f"{label} {execution} D={delay}: SR {cells[-1]['success']:.0%}, "
                                  f"max switch step {cells[-1]['max_switch_step']:.3f} rad")
     finally:
         close()
     return {"schema": "geact-chunking/1", "model": name, "settings": asdict(s), "tasks": [c.target for c in cases],
-            "seeds": seeds, "wall_s": time.monotonic() - t0, "cells": cells, "idm_ratio": idm_ratio(cells)}
+            "seeds": seeds, "wall_s": time.monotonic() - t0, "cells": cells, "idm_ratios": idm_ratios(cells)}
 
 
-def idm_ratio(cells: Sequence[dict]) -> float | None:
-    """The model's median IDM time with guidance (rtc) over the plain one (the other modes)."""
-    guided = [x for c in cells if c["policy"] == "model" and c["execution"] == "rtc"
-              for e in c["per_episode"] for x in e["idm_ms"]]
-    plain = [x for c in cells if c["policy"] == "model" and c["execution"] != "rtc"
+def idm_ratios(cells: Sequence[dict]) -> dict[str, float]:
+    """Per rtc Jacobian: the model's median IDM time with that guidance over the plain one."""
+    plain = [x for c in cells if c["policy"] == "model" and not c["execution"].startswith("rtc")
              for e in c["per_episode"] for x in e["idm_ms"]]
-    return float(np.median(guided) / np.median(plain)) if guided and plain else None
+    out = {}
+    for jac in JACOBIANS:
+        guided = [x for c in cells if c["policy"] == "model" and c["execution"] == f"rtc-{jac}"
+                  for e in c["per_episode"] for x in e["idm_ms"]]
+        if guided and plain:
+            out[jac] = float(np.median(guided) / np.median(plain))
+    return out
 

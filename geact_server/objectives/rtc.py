@@ -13,6 +13,12 @@ with weights decaying as eq. 5, and the tail is free. The guidance is pseudoinve
          a <- a - (v - w g) / n,  w = min(beta, (t^2 + (1 - t)^2) / (t (1 - t)))
 
 The weight is symmetric in t <-> 1 - t and infinite at pure noise (t = 1), where beta clips it.
+
+A row may ask for g = e instead (`jacobian="identity"`: the Jacobian d a_hat / d a_t taken as the
+identity, no backward pass). That Jacobian is I - t dv/da_t, near 0 for a flow whose velocity points
+at one answer whatever a_t is (an IDM shown the future), so the paper's g vanishes and the guidance
+pulls the prefix without pinning it; with the identity the last step alone moves a_hat most of the
+way (w / steps) to Y. Measured in docs/serving.md, "Real-time chunking".
 Everything happens in the IDM's own action space: the previous chunk's absolute joint targets are
 normalized as the IDM's output is de-normalized (NormStats, from the new observation's state).
 """
@@ -49,15 +55,18 @@ def guidance_weight(t: float, max_guidance: torch.Tensor) -> torch.Tensor:
 
 
 def guidance_rows(executions: Sequence[ExecutionState | None], norms: Sequence[NormStats], state: torch.Tensor,
-                  embodiments: Sequence[str], idm: IDM) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                  embodiments: Sequence[str], idm: IDM
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The robots' chunks in flight in the IDM's space: target Y [B, 54, 32] (standardized as the IDM's
     output, from each row's raw start `state` [B, 32]), weights W [B, 54, 32] (eq. 5 on the dense rows,
-    0 on the sparse rows and on the padded dims) and beta [B]. A row without one gets W = 0, beta = 0."""
+    0 on the sparse rows and on the padded dims), beta [B] and vjp [B] (bool: the row's guidance goes
+    through the flow's Jacobian). A row without one gets W = 0, beta = 0."""
     cfg = idm.cfg
     b = len(executions)
     target = torch.zeros(b, cfg.action_tokens, cfg.action_dim)
     weights = torch.zeros_like(target)
     beta = torch.zeros(b)
+    vjp = torch.zeros(b, dtype=torch.bool)
     for k, (ex, norm, emb) in enumerate(zip(executions, norms, embodiments, strict=True)):
         if ex is None:
             continue
@@ -69,29 +78,35 @@ def guidance_rows(executions: Sequence[ExecutionState | None], norms: Sequence[N
         w = prefix_weights(cfg.dense, ex.delay_steps, ex.guided_rows)
         weights[k, : cfg.dense] = w[:, None] * dim_mask(emb).float()[None, :]
         beta[k] = float(ex.max_guidance)
-    return target, weights, beta
+        vjp[k] = ex.jacobian == "vjp"
+    return target, weights, beta, vjp
 
 
 def _guided_velocity(idm: IDM, a: torch.Tensor, t: torch.Tensor, tv: float, cond: IDMCondition,
-                     target: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """-> (v, g): the velocity at a_t and the vector-Jacobian product of W * (Y - a_hat) through
-    a_hat = a_t - t v (the paper's A_hat^1) with respect to a_t."""
+                     target: torch.Tensor, weights: torch.Tensor, vjp: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """-> (v, g): the velocity at a_t and, per row, the vector-Jacobian product of e = W * (Y - a_hat)
+    through a_hat = a_t - t v (the paper's A_hat^1) with respect to a_t (vjp) or e itself (not vjp)."""
+    if not bool(vjp.any()):  # no row needs the backward pass
+        v = idm.velocity(a, t, cond)
+        return v, weights * (target - (a - tv * v))
     with torch.enable_grad():
         x = a.detach().requires_grad_(True)
         v = idm.velocity(x, t, cond)
         a_hat = x - tv * v
         err = (weights * (target - a_hat)).detach()
         (g,) = torch.autograd.grad(a_hat, x, grad_outputs=err)
-    return v.detach(), g
+    return v.detach(), torch.where(vjp[:, None, None], g, err)
 
 
 @torch.no_grad()
 def sample_actions_guided(idm: IDM, state: torch.Tensor, embodiment: torch.Tensor, ctx: torch.Tensor,
-                          target: torch.Tensor, weights: torch.Tensor, max_guidance: torch.Tensor, steps: int = 5,
-                          noise: torch.Tensor | None = None, generator: torch.Generator | None = None,
-                          cache_context: bool = True) -> torch.Tensor:
+                          target: torch.Tensor, weights: torch.Tensor, max_guidance: torch.Tensor,
+                          vjp: torch.Tensor | None = None, steps: int = 5, noise: torch.Tensor | None = None,
+                          generator: torch.Generator | None = None, cache_context: bool = True) -> torch.Tensor:
     """sample_actions (action_flow.py) with RTC guidance toward `target` [B, 54, 32] under
-    `weights` [B, 54, 32], clipped per row at `max_guidance` [B] (guidance_rows makes all three).
+    `weights` [B, 54, 32], clipped per row at `max_guidance` [B], through the flow's Jacobian where
+    `vjp` [B] (None: every row) and as e itself elsewhere (guidance_rows makes all four).
     A step whose weight is 0 for every row is sample_actions' own step, so beta = 0 gives its
     chunk bit for bit; a row with weight 0 in a guided step moves by its plain velocity."""
     cfg = idm.cfg
@@ -100,6 +115,8 @@ def sample_actions_guided(idm: IDM, state: torch.Tensor, embodiment: torch.Tenso
                                                     generator=generator)
     cond = idm.condition(state, embodiment, ctx, cache_kv=cache_context)
     max_guidance = max_guidance.to(device=a.device, dtype=torch.float32)
+    vjp = torch.ones(b, dtype=torch.bool) if vjp is None else vjp
+    vjp = vjp.to(device=a.device, dtype=torch.bool)
     for i in range(steps):
         tv = 1.0 - i / steps
         t = torch.full((b,), tv, device=state.device)
@@ -107,6 +124,6 @@ def sample_actions_guided(idm: IDM, state: torch.Tensor, embodiment: torch.Tenso
         if not bool((w > 0).any()):
             a = a - idm.velocity(a, t, cond) / steps
             continue
-        v, g = _guided_velocity(idm, a, t, tv, cond, target, weights)
+        v, g = _guided_velocity(idm, a, t, tv, cond, target, weights, vjp)
         a = a - (v - w[:, None, None].to(g.dtype) * g) / steps
     return a  # [B, 54, 32]

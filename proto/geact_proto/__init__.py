@@ -80,6 +80,7 @@ from geact_proto.pipeline import (
 )
 from geact_proto.schemas import (
                                DEFAULT_MAX_GUIDANCE,
+                               JACOBIANS,
                                ActionChunk,
                                ChunkInfo,
                                DecodeRequest,
@@ -130,7 +131,7 @@ __all__ = [
     "ACTION_PATH", "ACTION_WAVES", "OFF_ACTION_PATH", "PIPELINE", "WORKER_KINDS", "WORKER_STAGES", "StageSpec",
     "reads_of", "spec_of", "ChunkSchedule", "assemble_chunk",
     # schemas
-    "ActionChunk", "PredictedFrames", "ChunkInfo", "DEFAULT_MAX_GUIDANCE", "DecodeRequest", "DecodeResult",
+    "ActionChunk", "PredictedFrames", "ChunkInfo", "DEFAULT_MAX_GUIDANCE", "JACOBIANS", "DecodeRequest", "DecodeResult",
     "EmbodimentInfo", "EncodeRequest", "EncodeResult", "ExecutionState", "GroundingRequest", "GroundingResult",
     "IdmRequest", "IdmResult", "Metadata", "Observation",
     "PlanRequest", "PlanResult", "StageRequest", "StageResult", "WireError", "WireModel", "error_packb",

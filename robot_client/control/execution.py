@@ -65,13 +65,14 @@ def expected_delay(delay: DelaySteps, latencies_ms: list[float], dt: float) -> i
     return max((steps_of(ms, dt) for ms in latencies_ms[-RECENT_CALLS:]), default=0)
 
 
-def execution_state(chunk: ActionChunk, offset: int, delay: int, max_guidance: float) -> ExecutionState | None:
+def execution_state(chunk: ActionChunk, offset: int, delay: int, max_guidance: float,
+                    jacobian: str = "vjp") -> ExecutionState | None:
     """What the robot tells the server of `chunk` when it observes at its row `offset`; None when no row is left."""
     remaining = np.asarray(chunk.actions[offset:], dtype=np.float32)
     if offset < 0 or remaining.shape[0] == 0:
         return None
     return ExecutionState(remaining_actions=remaining, delay_steps=min(delay, remaining.shape[0]),
-                          max_guidance=max_guidance, prev_chunk_id=chunk.chunk_id)
+                          max_guidance=max_guidance, prev_chunk_id=chunk.chunk_id, jacobian=jacobian)
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,7 @@ from geact_proto import (
     DEFAULT_MAX_GUIDANCE,
     DENSE_ACTIONS,
     IMAGE_SIZE,
+    JACOBIANS,
     ActionChunk,
     ExecutionState,
     Observation,
@@ -83,6 +84,10 @@ class LoopConfig:
     the real delay, paced to the wall clock"""
     max_guidance: float = DEFAULT_MAX_GUIDANCE
     """rtc: the guidance weight's clip beta (0: the plain sampler)"""
+    # identity by default: on the shipped model it pins the frozen rows where the paper's vjp only pulls
+    # them (docs/serving.md, "Real-time chunking": the largest switch step at D = 6, 0.015 against 0.071 rad)
+    rtc_jacobian: str = "identity"
+    """rtc: the guidance's Jacobian, identity (no backward pass) or vjp (the paper's Algorithm 1)"""
     async_mode: Annotated[bool, arg(name="async")] = False
     """the same as --execution blend (kept for older command lines)"""
     execute_n: int | None = None  # None: the chunk's own execute_n (30 for GE-Act)
@@ -124,6 +129,8 @@ class LoopConfig:
         check_delay(self.delay_steps)
         if not 0 <= self.max_guidance <= 100:
             raise ValueError(f"max_guidance: expected a number in [0, 100], got {self.max_guidance}")
+        if self.rtc_jacobian not in JACOBIANS:
+            raise ValueError(f"rtc_jacobian: expected one of {'|'.join(JACOBIANS)}, got {self.rtc_jacobian!r}")
         if self.execute_n is not None and not 1 <= self.execute_n <= DENSE_ACTIONS:
             raise ValueError(f"execute_n: expected 1..{DENSE_ACTIONS}, got {self.execute_n}")
         if not 0 <= self.prefetch < DENSE_ACTIONS or not 0 <= self.blend_n < DENSE_ACTIONS:
@@ -322,7 +329,8 @@ class SimLoop:
                     ex = None
                     if cfg.execution == "rtc":  # the rows still to run, d of them before the reply applies
                         ex = execution_state(chunk, offset, expected_delay(cfg.delay_steps, res.latencies_ms,
-                                                                            CONTROL_DT), cfg.max_guidance)
+                                                                            CONTROL_DT), cfg.max_guidance,
+                                             cfg.rtc_jacobian)
                     pending = self._request(observe(env, instruction, cfg.robot_id, execution=ex), res)
                 if pending is not None:
                     if pending.ready(env.steps):

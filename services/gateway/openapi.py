@@ -21,7 +21,7 @@ from geact_proto import (
     Observation,
 )
 from geact_proto.keys import ROBOT_ID_RE
-from geact_proto.schemas.execution import DEFAULT_MAX_GUIDANCE, MAX_DELAY, MAX_GUIDANCE, ExecutionState
+from geact_proto.schemas.execution import DEFAULT_MAX_GUIDANCE, JACOBIANS, MAX_DELAY, MAX_GUIDANCE, ExecutionState
 
 from services.gateway.openapi_chunk import chunk_responses
 from services.gateway.request import FIELDS, MSGPACK, ActRequest
@@ -52,6 +52,10 @@ def _execution_schema() -> dict[str, Any]:
                                              f"{DENSE_ACTIONS} - len(remaining_actions)"},
         "prev_chunk_id": {"type": ["string", "null"], "minLength": 1, "maxLength": 64, "default": None,
                           "description": "the chunk_id of the chunk being executed"},
+        "jacobian": {"type": "string", "enum": list(JACOBIANS), "default": "vjp",
+                     "description": "the guidance's Jacobian: vjp through the flow (the paper's Algorithm 1) or "
+                                    "identity (no backward pass; pins the frozen rows on a flow that depends weakly "
+                                    "on its noised input, docs/serving.md)"},
     }
     assert set(properties) == set(ExecutionState.model_fields), set(properties) ^ set(ExecutionState.model_fields)
     return {"type": ["object", "null"], "required": ["remaining_actions", "delay_steps"],

@@ -30,12 +30,15 @@ def test_smoke_run_writes_the_table_and_plot(tmp_path, capsys):
     assert rc == 0
     doc = json.loads((out / "results.json").read_text())
     cells = {(c["policy"], c["execution"], c["delay"]) for c in doc["cells"]}
-    assert cells == {(p, e, d) for p in ("model", "expert") for e in ("sync", "async", "blend", "rtc") for d in (0, 3)}
+    modes = {"model": ("sync", "async", "blend", "rtc-identity", "rtc-vjp"),
+             "expert": ("sync", "async", "blend", "rtc")}
+    assert cells == {(p, e, d) for p, es in modes.items() for e in es for d in (0, 3)}
     for c in doc["cells"]:
         assert c["episodes"] == 1 and c["calls"] >= 2 and not c["errors"], c
         assert (c["idm_ms"] is None) == (c["policy"] == "expert")
-    assert doc["idm_ratio"] > 0
+    assert set(doc["idm_ratios"]) == {"identity", "vjp"} and min(doc["idm_ratios"].values()) > 0
     table = (out / "table.md").read_text()
-    assert "| model | rtc | 3 | 1 |" in table and table in capsys.readouterr().out
+    assert "| model | rtc-vjp | 3 | 1 |" in table and table in capsys.readouterr().out
     assert (out / "chunking.png").read_bytes()[:4] == b"\x89PNG"
     assert main(["--executions", "sync,fast", "--out", str(out)]) == 2
+    assert main(["--rtc-jacobian", "exact", "--out", str(out)]) == 2

@@ -26,7 +26,7 @@ def _ex(**over) -> dict:
 
 
 def test_round_trips_msgpack_and_json_lists():
-    ex = ExecutionState(**_ex(max_guidance=2.5, execution_horizon=35, prev_chunk_id="abc123"))
+    ex = ExecutionState(**_ex(max_guidance=2.5, execution_horizon=35, prev_chunk_id="abc123", jacobian="identity"))
     assert ex.guided_rows == 52 - 35
     obs = _obs(execution=ex)
     back = Observation.unpackb(obs.packb())
@@ -35,6 +35,7 @@ def test_round_trips_msgpack_and_json_lists():
     doc = {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in ex.to_wire().items()}
     assert _obs(execution=doc).execution == ex
     assert ExecutionState(**_ex()).guided_rows == 22 and ExecutionState(**_ex()).max_guidance == 5.0
+    assert ExecutionState(**_ex()).jacobian == "vjp"  # the paper's Algorithm 1 unless asked otherwise
 
 
 def test_without_it_the_wire_is_unchanged():
@@ -56,6 +57,8 @@ BAD = [
     (dict(execution_horizon=29), "execution.execution_horizon", "an integer in [30, 49]"),
     (dict(execution_horizon=50), "execution.execution_horizon", "an integer in [30, 49]"),
     (dict(prev_chunk_id="a/b"), "execution.prev_chunk_id", "key chunk"),
+    (dict(jacobian="none"), "execution.jacobian", "one of ['vjp', 'identity']"),
+    (dict(jacobian=1), "execution.jacobian", "one of ['vjp', 'identity']"),
     (dict(remaining_actions=np.zeros((53, 14), np.float32)), "execution.remaining_actions", "1 <= n <= 52"),
     (dict(remaining_actions=np.zeros((0, 14), np.float32)), "execution.remaining_actions", "1 <= n <= 52"),
     (dict(remaining_actions=np.zeros((5, 13), np.float32), delay_steps=1), "execution.remaining_actions",

@@ -87,18 +87,36 @@ def test_beta_zero_serves_the_plain_chunk_bit_for_bit(debug_policy):
     assert np.array_equal(off.actions, plain.actions) and np.array_equal(off.sparse_actions, plain.sparse_actions)
 
 
+@pytest.mark.parametrize("jacobian", ["vjp", "identity"])
 @pytest.mark.parametrize("d", [3, 10])
-def test_the_frozen_prefix_comes_back(debug_policy, d):
+def test_the_frozen_prefix_comes_back(debug_policy, d, jacobian):
     obs = synthetic_observation()
     prev = debug_policy.act(obs, seed=2).actions[30:]  # another draw: a plan the new one would not follow
     plain = debug_policy.act(obs, seed=1).actions
-    ex = ExecutionState(remaining_actions=prev, delay_steps=d)
+    ex = ExecutionState(remaining_actions=prev, delay_steps=d, jacobian=jacobian)
     guided = debug_policy.act(obs.model_copy(update={"execution": ex}), seed=1).actions
     frozen = np.abs(guided[:d] - prev[:d]).max()
     assert frozen < FROZEN_TOL, frozen
     assert np.abs(plain[:d] - prev[:d]).max() > 100 * frozen
     # past the guided rows (H - s = 22) the chunk is free: no pull toward the (padded) previous chunk
     assert np.abs(guided[22:] - plain[22:]).max() > 0
+
+
+def test_identity_and_vjp_rows_batch_together_as_each_alone(debug_policy):
+    """vjp [B] picks the Jacobian per row: a batch mixing them gives each row its own chunk, and a batch
+    without a vjp row skips the backward pass but steps as the identity rows of a mixed one."""
+    idm = debug_policy.idm
+    with torch.no_grad():
+        ctx, state, ids, noise = _idm_inputs(debug_policy)
+        target, ones, beta = torch.randn_like(noise), torch.ones_like(noise), torch.full((3,), 5.0)
+        run = lambda vjp: sample_actions_guided(idm, state, ids, ctx, target, ones, beta, torch.tensor(vjp),  # noqa: E731
+                                                noise=noise.clone())
+        all_vjp, all_id, mixed = run([True] * 3), run([False] * 3), run([True, False, True])
+        default = sample_actions_guided(idm, state, ids, ctx, target, ones, beta, noise=noise.clone())
+    assert torch.equal(default, all_vjp)  # vjp None: every row the paper's
+    torch.testing.assert_close(mixed[[0, 2]], all_vjp[[0, 2]], rtol=0, atol=1e-5)
+    torch.testing.assert_close(mixed[1], all_id[1], rtol=0, atol=1e-5)
+    assert (all_id - all_vjp).abs().max() > 1e-3  # they are different guidance
 
 
 def test_the_previous_chunk_is_normalized_as_the_idm_denormalizes(debug_policy):
@@ -113,11 +131,11 @@ def test_the_previous_chunk_is_normalized_as_the_idm_denormalizes(debug_policy):
     state = torch.zeros(1, 32)
     state[0, :dof] = torch.randn(dof, generator=g)
     rem = np.random.default_rng(0).normal(size=(20, dof)).astype(np.float32)
-    y, w, beta = guidance_rows([ExecutionState(remaining_actions=rem, delay_steps=4, max_guidance=3.0)], [norm],
+    y, w, beta, vjp = guidance_rows([ExecutionState(remaining_actions=rem, delay_steps=4, max_guidance=3.0)], [norm],
                                state, ["aloha"], debug_policy.idm)
     back = norm.denormalize_actions(y[0], state[0])
     np.testing.assert_allclose(back[:20, :dof].numpy(), rem, atol=1e-5)
     assert torch.all(w[0, :4, :dof] == 1) and torch.all(w[0, 20:] == 0) and torch.all(w[0, :, dof:] == 0)
-    assert beta.tolist() == [3.0]
-    y2, w2, b2 = guidance_rows([None], [norm], state, ["aloha"], debug_policy.idm)
+    assert beta.tolist() == [3.0] and vjp.tolist() == [True]
+    y2, w2, b2, _ = guidance_rows([None], [norm], state, ["aloha"], debug_policy.idm)
     assert not w2.any() and b2.tolist() == [0.0]

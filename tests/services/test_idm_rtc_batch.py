@@ -37,7 +37,8 @@ def test_mixed_batch_equals_each_row_alone(handler, debug_policy):
     reqs = [_request(debug_policy, 0),
             _request(debug_policy, 1, ExecutionState(remaining_actions=prev, delay_steps=4)),
             _request(debug_policy, 2),
-            _request(debug_policy, 3, ExecutionState(remaining_actions=prev[5:], delay_steps=0, max_guidance=2.0))]
+            _request(debug_policy, 3, ExecutionState(remaining_actions=prev[5:], delay_steps=0, max_guidance=2.0)),
+            _request(debug_policy, 4, ExecutionState(remaining_actions=prev, delay_steps=6, jacobian="identity"))]
     batch = handler.run(reqs)
     alone = [handler.run([r])[0] for r in reqs]
     for b, a in zip(batch, alone, strict=True):

@@ -14,7 +14,7 @@ from geact_proto.zconfig import ZenohSettings, build_config, config_dict, open_s
 
 from services.batching import Batcher, BatchSettings, Pending
 from services.gateway.images import decode_image, encode_png
-from services.launcher import free_port, parse_replicas
+from services.launcher import ServeSettings, Stack, auto_threads, free_port, parse_replicas, parse_threads
 from services.zrpc import query, replica_key
 from tests.fixtures.bodies import b64, encoded, frame
 from tests.fixtures.network import endpoint, wait_for
@@ -167,6 +167,26 @@ def test_replicas_parse_and_register():
     assert res.exit_code == 0 and all(c in res.output for c in ("serve", "worker", "gateway"))
     res = CliRunner().invoke(app, ["worker", "idm"])  # neither --preset nor --checkpoint
     assert res.exit_code != 0
+
+
+def test_torch_threads_per_worker_kind(monkeypatch):
+    """--torch-threads: auto gives the stages that run one after another every core and grounding,
+    which overlaps encode, half; N is every kind; kind=N overrides auto for that kind; each worker's
+    command line carries its own kind's count."""
+    assert auto_threads(2) == {"grounding": 1, "svp": 2, "idm": 2}
+    assert auto_threads(1) == {"grounding": 1, "svp": 1, "idm": 1}
+    assert auto_threads(16) == {"grounding": 8, "svp": 16, "idm": 16}
+    monkeypatch.setattr("services.launcher.usable_cores", lambda: 4)
+    assert parse_threads("auto") == parse_threads("") == {"grounding": 2, "svp": 4, "idm": 4}
+    assert parse_threads("3") == {"grounding": 3, "svp": 3, "idm": 3}
+    assert parse_threads("idm=1") == {"grounding": 2, "svp": 4, "idm": 1}
+    for bad in ("0", "dit=2", "svp=0", "svp=two"):
+        with pytest.raises(ValueError, match="--torch-threads"):
+            parse_threads(bad)
+    assert ServeSettings(preset="debug", torch_threads=2).torch_threads == {"grounding": 2, "svp": 2, "idm": 2}
+    stack = Stack(ServeSettings(preset="debug", torch_threads=parse_threads("grounding=1,svp=3,idm=2")))
+    got = {name: w.torch_threads for name, w in stack.child_settings if name != "gateway"}
+    assert got == {"grounding-0": 1, "svp-0": 3, "idm-0": 2}
 
 
 def test_a_decode_goes_to_the_side_queue_even_when_that_queue_is_empty(debug_policy):

@@ -29,6 +29,12 @@ DEFAULT_MAX_GUIDANCE = 5.0  # the paper's beta (its experiments' value)
 # range with room to spare.
 MAX_GUIDANCE = 100.0
 MAX_DELAY = DENSE_ACTIONS - 1  # at least the chunk's last row is new
+# How the guidance term reaches the noised chunk: "vjp" through the flow's estimate of the final chunk
+# (Algorithm 1: g = e . d a_hat / d a_t, a backward pass per step), "identity" with that Jacobian taken
+# as the identity (g = e: no backward pass). A flow that depends weakly on its noised input (an IDM that
+# sees the future) has a small Jacobian, so "vjp" pulls the prefix and "identity" pins it
+# (docs/serving.md, "Real-time chunking", measured).
+JACOBIANS = ("vjp", "identity")
 
 
 def _int_in(v: Any, field: str, *, lo: int, hi: int) -> int:
@@ -42,6 +48,12 @@ def _max_guidance(v: Any, field: str) -> float:
     if x > MAX_GUIDANCE:
         raise ValidationFailure(field, f"a finite number in [0, {MAX_GUIDANCE:g}]", describe(v))
     return x
+
+
+def _jacobian(v: Any, field: str) -> str:
+    if not isinstance(v, str) or v not in JACOBIANS:
+        raise ValidationFailure(field, f"one of {list(JACOBIANS)}", describe(v))
+    return v
 
 
 def _horizon(v: Any, field: str) -> int | None:
@@ -63,6 +75,8 @@ class ExecutionState(WireModel):
     # s: the mask is 0 from row H - s on (H = 52); None: H - n, every remaining row guided
     execution_horizon: Annotated[int | None, checked(_horizon)] = None
     prev_chunk_id: ChunkId | None = None  # the chunk being executed (logs, the console)
+    # the guidance's Jacobian (JACOBIANS above): "vjp" is the paper's, "identity" needs no backward pass
+    jacobian: Annotated[str, checked(_jacobian)] = "vjp"
 
     @model_validator(mode="after")
     def _consistent(self) -> ExecutionState:

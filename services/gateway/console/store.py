@@ -121,7 +121,8 @@ def _execution(obs: Any) -> dict | None:
     if ex is None:
         return None
     return {"frozen": int(ex.delay_steps), "remaining": int(ex.remaining_actions.shape[0]),
-            "guided": int(ex.guided_rows), "max_guidance": float(ex.max_guidance), "prev_chunk_id": ex.prev_chunk_id}
+            "guided": int(ex.guided_rows), "max_guidance": float(ex.max_guidance), "prev_chunk_id": ex.prev_chunk_id,
+            "jacobian": ex.jacobian}
 
 
 def _jpeg(arr: Any, size: tuple[int, int] | None = None) -> bytes:
