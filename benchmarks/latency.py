@@ -185,8 +185,10 @@ def main(argv: list[str] | None = None) -> int:
     # stack's processes (not the model) are what the in-process figure pays for.
     alone = Paths.alone(a.preset, a.runtime, a.threads, 3 + a.calls)[3:]
     try:
+        t = time.perf_counter()
         stack.start()
         stack.wait_ready()
+        ready_s = round(time.perf_counter() - t, 1)  # launch to /readyz: model loads and every worker's warm-up
         paths = Paths(a.preset, a.runtime, a.threads, stack)
         calls = {"in process": paths.inprocess, "POST /act": paths.act, "Zenoh": paths.zenoh_act,
                  "POST /act + future": paths.act_future}
@@ -234,7 +236,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n| robots at once | calls/s | p50 (ms) | p90 (ms) |\n|---:|---:|---:|---:|\n"
           f"| 1 | {one['calls_per_s']} | {one['p50_ms']} | {one['p90_ms']} |\n"
           f"| {a.robots} | {many['calls_per_s']} | {many['p50_ms']} | {many['p90_ms']} |")
-    print(f"\nthe stack's first POST /act after /readyz: {first} ms (steady p50 {rows['POST /act']['p50_ms']} ms); "
+    print(f"\nthe stack answered /readyz {ready_s} s after launch (model loads and warm-ups)")
+    print(f"the stack's first POST /act after /readyz: {first} ms (steady p50 {rows['POST /act']['p50_ms']} ms); "
           "its timing_ms against the steady medians: " + ", ".join(
               f"{k} {v:.0f} ({statistics.median(parts['POST /act'][k]):.0f})" for k, v in first_parts.items()
               if parts["POST /act"].get(k)))
@@ -247,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps({"args": vars(a), "paths": rows, "robots": [one, many], "first_ms": first,
-                                           "first_timing_ms": first_parts,
+                                           "first_timing_ms": first_parts, "ready_s": ready_s,
                                            "ratios": {k: round(v, 3) for k, v in ratios.items()},
                                            "parts": {p: {k: round(statistics.median(v), 2) for k, v in d.items()}
                                                      for p, d in parts.items()}}, indent=1))
