@@ -18,7 +18,7 @@ served reply's timing_ms splits a call into per-stage compute, queue (waiting fo
 hop (Zenoh + serialization); the table prints their medians. The ratios come last: served / in
 process (the target <= 1.3x) and futures on / off (<= 1.10x). Never while a training job runs.
 
-    python -m benchmarks.latency --preset small --runtime default --threads 2 --worker-threads auto --calls 30
+    python -m benchmarks.latency --preset small --runtime default --threads 2 --worker-threads 1 --calls 30
 """
 
 from __future__ import annotations
@@ -67,6 +67,7 @@ class Paths:
         self.body_future = packb({**body, "return_future": True})
         self.zenoh = ZenohPolicyClient(stack.endpoint, timeout=120.0, robot_id="bench-z")
         self.fetches: list[threading.Thread] = []
+        self.decoded = self.superseded = 0  # the futures' fates (a robot's newer decode replaces its queued one)
 
     @staticmethod
     def alone(preset: str, runtime: str, threads: int, calls: int) -> list[float]:
@@ -112,8 +113,21 @@ class Paths:
         self.fetches.clear()
 
     def _fetch(self, chunk_id: str) -> None:
+        """Until the frames are there: a 503 is "still decoding after wait_s" (ask again), anything else
+        but 200 is a failure. (This once asked with wait_s 60, above the route's 30 s bound: every fetch
+        came back 422 at once, settle() waited for nothing, and the decodes ran on into the next paths'
+        blocks; the in-process row paid for them: 1.2-1.6 s against 141-149 ms before the stack.)"""
         with httpx.Client(timeout=120) as c:
-            c.get(f"{self.url}/futures/{chunk_id}", params={"wait_s": 60}, headers={"accept": "application/msgpack"})
+            while True:
+                r = c.get(f"{self.url}/futures/{chunk_id}", params={"wait_s": 30},
+                          headers={"accept": "application/msgpack"})
+                if r.status_code == 404 and b"superseded" in r.content:  # this robot's newer decode replaced it
+                    self.superseded += 1
+                    return
+                if r.status_code != 503:
+                    r.raise_for_status()
+                    self.decoded += 1
+                    return
 
     def zenoh_act(self) -> dict:
         return dict(self.zenoh.act(self.obs).timing_ms)
@@ -170,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preset", default="small")
     ap.add_argument("--runtime", default="default", help="geact_server/runtime.py: eager, default, compiled, ...")
     ap.add_argument("--threads", type=int, default=2, help="torch threads in process")
-    ap.add_argument("--worker-threads", default="auto", help="`geact serve --torch-threads`: auto, N or kind=N,...")
+    ap.add_argument("--worker-threads", default="1", help="`geact serve --torch-threads`: N or kind=N,... (default 1)")
     ap.add_argument("--calls", type=int, default=30, help="timed calls per path (after 3 warm-up calls)")
     ap.add_argument("--block", type=int, default=5)
     ap.add_argument("--robots", type=int, default=8)
@@ -216,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"latency: {done}/{a.calls} calls per path", file=sys.stderr, flush=True)
         one = robots_at_once(stack.url, paths.body, 1, a.calls)
         many = robots_at_once(stack.url, paths.body, a.robots, max(2, a.calls // 2))
+        decoded, superseded = paths.decoded, paths.superseded
         paths.close()
     finally:
         stack.stop()
@@ -236,7 +251,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n| robots at once | calls/s | p50 (ms) | p90 (ms) |\n|---:|---:|---:|---:|\n"
           f"| 1 | {one['calls_per_s']} | {one['p50_ms']} | {one['p90_ms']} |\n"
           f"| {a.robots} | {many['calls_per_s']} | {many['p50_ms']} | {many['p90_ms']} |")
-    print(f"\nthe stack answered /readyz {ready_s} s after launch (model loads and warm-ups)")
+    print(f"\nPOST /act + future: {decoded} chunks' frames decoded, {superseded} superseded by the robot's newer "
+          "chunk before their decode started")
+    print(f"the stack answered /readyz {ready_s} s after launch (model loads and warm-ups)")
     print(f"the stack's first POST /act after /readyz: {first} ms (steady p50 {rows['POST /act']['p50_ms']} ms); "
           "its timing_ms against the steady medians: " + ", ".join(
               f"{k} {v:.0f} ({statistics.median(parts['POST /act'][k]):.0f})" for k, v in first_parts.items()
@@ -251,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps({"args": vars(a), "paths": rows, "robots": [one, many], "first_ms": first,
                                            "first_timing_ms": first_parts, "ready_s": ready_s,
+                                           "futures": {"decoded": decoded, "superseded": superseded},
                                            "ratios": {k: round(v, 3) for k, v in ratios.items()},
                                            "parts": {p: {k: round(statistics.median(v), 2) for k, v in d.items()}
                                                      for p, d in parts.items()}}, indent=1))

@@ -40,6 +40,9 @@ class Pending:
     request: Any
     query: Any  # the zenoh.Query to answer
     t_recv: float = field(default_factory=time.perf_counter)
+    # A put with a supersede key replaces the queued requests of the same stage and key (a robot's
+    # older decode); None: it replaces nothing
+    supersede: Hashable | None = None
 
     @property
     def group(self) -> tuple[Any, Hashable]:
@@ -53,10 +56,19 @@ class Batcher:
         self._cv = threading.Condition()
         self._closed = False
 
-    def put(self, item: Pending) -> None:
+    def put(self, item: Pending) -> list[Pending]:
+        """Queue `item`; -> the queued requests it supersedes (same stage and supersede key, not yet
+        taken by a batch), removed from the queue for the caller to answer."""
         with self._cv:
+            gone: list[Pending] = []
+            if item.supersede is not None:
+                keep: deque[Pending] = deque()
+                for old in self._items:
+                    (gone if old.stage == item.stage and old.supersede == item.supersede else keep).append(old)
+                self._items = keep
             self._items.append(item)
             self._cv.notify_all()
+            return gone
 
     def __len__(self) -> int:
         with self._cv:

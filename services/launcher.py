@@ -77,34 +77,25 @@ def replicas_text(replicas: dict[str, int]) -> str:
     return ",".join(f"{kind}={n}" for kind, n in replicas.items())
 
 
-def usable_cores() -> int:
-    """The cores this process may run on (its affinity mask, what a container's cpuset leaves)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
-def auto_threads(cores: int | None = None) -> dict[str, int]:
-    """Torch threads per worker kind when --torch-threads is not given (docs/serving.md, "Threads").
-
-    A request's stages run one after another, except grounding beside encode (the gateway sends both
-    at once): so the svp worker (encode, plan) and the idm worker each get every core, and grounding,
-    which overlaps encode, half of them. Measured on the small preset by benchmarks.latency."""
-    n = usable_cores() if cores is None else cores
-    return {"grounding": max(1, n // 2), "svp": n, "idm": n}
+# One torch thread per worker unless told: measured on 2 cores (docs/serving.md, "Threads"), two per
+# svp and idm worker made POST /act slower (230 against 203 ms p50): the plan and IDM stages' small ops
+# lose more to thread hand-offs than they gain, and only encode got faster.
+DEFAULT_TORCH_THREADS = 1
 
 
 def parse_threads(text: str) -> dict[str, int]:
-    """'auto' -> auto_threads(); '2' -> 2 for every kind; 'svp=2,idm=2' -> those, auto for the rest."""
+    """'2' -> 2 for every worker kind; 'svp=2,idm=2' -> those, DEFAULT_TORCH_THREADS for the rest."""
     text = (text or "").strip()
     if text.isdigit():
         if int(text) < 1:
-            raise ValueError(f"--torch-threads: expected N >= 1, 'auto' or kind=N,..., got {text!r}")
+            raise ValueError(f"--torch-threads: expected N >= 1 or kind=N,..., got {text!r}")
         return {k: int(text) for k in WORKER_KINDS}
-    out = auto_threads()
-    for part in (p.strip() for p in text.split(",") if p.strip() and p.strip() != "auto"):
+    out = {k: DEFAULT_TORCH_THREADS for k in WORKER_KINDS}
+    for part in (p.strip() for p in text.split(",") if p.strip()):
         kind, _, n = part.partition("=")
         if kind not in WORKER_KINDS or not n.isdigit() or int(n) < 1:
-            raise ValueError(f"--torch-threads: expected 'auto', N >= 1 or kind=N,... with kind in "
-                             f"{list(WORKER_KINDS)} and N >= 1, got {part!r}")
+            raise ValueError(f"--torch-threads: expected N >= 1 or kind=N,... with kind in {list(WORKER_KINDS)} "
+                             f"and N >= 1, got {part!r}")
         out[kind] = int(n)
     return out
 
@@ -129,10 +120,9 @@ class ServeSettings:
     replicas: Annotated[dict[str, int], text_form(parse_replicas, replicas_text, metavar="KIND=N,...")] = field(
         default_factory=lambda: parse_replicas(""))
     """replicas per worker kind, e.g. svp=2,idm=2"""
-    torch_threads: Annotated[dict[str, int], text_form(parse_threads, replicas_text, metavar="auto|N|KIND=N,...")] = \
-        field(default_factory=auto_threads)
-    """torch threads per worker kind: auto (svp and idm every core, grounding half: the stages run one after
-    another), N for every kind, or e.g. svp=2,idm=2"""
+    torch_threads: Annotated[dict[str, int], text_form(parse_threads, replicas_text, metavar="N|KIND=N,...")] = \
+        field(default_factory=lambda: parse_threads(""))
+    """torch threads per worker: N for every kind, or per kind, e.g. svp=2 (the rest 1)"""
     runtime: Annotated[str, arg(help=f"how workers run the model: {RUNTIME_HELP}")] = "default"
     dtype: Annotated[str, one_of(AUTOCAST_DTYPES), arg(help=f"workers' {DTYPE_HELP}")] = "fp32"
     batch: BatchSettings = field(default_factory=BatchSettings)

@@ -28,6 +28,7 @@ import msgpack
 
 from geact_proto import (
     OFF_ACTION_PATH,
+    NotFound,
     ProtocolError,
     Stage,
     StageUnavailable,
@@ -212,7 +213,14 @@ class Worker:
                 closing = StageUnavailable(f"worker {self.worker_id} is shutting down", stage=stage.value)
                 self._error(query, closing, stage)
                 continue
-            batcher.put(Pending(stage, key, req, query, t_recv))
+            # A robot's newer decode replaces its older one still queued: back to back with futures a
+            # decode (seconds on CPU, at nice 19) falls behind the chunks, and frames of a plan the robot
+            # has left are worth less than the next one's. The replaced request is answered, not dropped.
+            robot = getattr(req, "robot_id", None) if side else None
+            for old in batcher.put(Pending(stage, key, req, query, t_recv, supersede=robot)):
+                self._error(old.query, NotFound(f"predicted frames of robot {robot!r} superseded by its newer chunk's "
+                                                "before their decode started; fetch the newer chunk's frames",
+                                                stage=stage.value), stage)
 
     @property
     def queued(self) -> int:

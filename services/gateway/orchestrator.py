@@ -61,7 +61,7 @@ REQUESTS: Mapping[Stage, Callable[[Observation, Mapping[Stage, Any]], StageReque
                                          mask=r[Stage.GROUNDING].mask),
     Stage.IDM: lambda obs, r: IdmRequest(embodiment=obs.embodiment, latents=r[Stage.ENCODE].latents,
                                          future=r[Stage.PLAN].future, state=obs.state, execution=obs.execution),
-    Stage.DECODE: lambda _, r: DecodeRequest(latents=r[Stage.PLAN].future),
+    Stage.DECODE: lambda obs, r: DecodeRequest(latents=r[Stage.PLAN].future, robot_id=obs.robot_id),
 }
 
 

@@ -327,10 +327,7 @@ def test_the_launcher_writes_each_childs_settings_as_its_flags():
     stack, calls = _spawned(ServeSettings(checkpoint="/ckpt"))
     assert parse(GatewaySettings, calls["gateway"][1:]) == GatewaySettings(model_name="geact",
                                                                                 instance_id=stack.instance)
-    auto = launcher.auto_threads()  # the serve default: per kind, from this machine's cores
-    assert parse(WorkerSettings, calls["idm-0"][1:]) == WorkerSettings(kind="idm", checkpoint="/ckpt",
-                                                                       torch_threads=auto["idm"])
-    assert parse(WorkerSettings, calls["grounding-0"][1:]).torch_threads == auto["grounding"]
+    assert parse(WorkerSettings, calls["idm-0"][1:]) == WorkerSettings(kind="idm", checkpoint="/ckpt")
     assert "--torch-threads" in calls["idm-0"]  # always: GEACT_TORCH_THREADS in the launcher's env must not win
 
 

@@ -14,7 +14,7 @@ from geact_proto.zconfig import ZenohSettings, build_config, config_dict, open_s
 
 from services.batching import Batcher, BatchSettings, Pending
 from services.gateway.images import decode_image, encode_png
-from services.launcher import ServeSettings, Stack, auto_threads, free_port, parse_replicas, parse_threads
+from services.launcher import ServeSettings, Stack, free_port, parse_replicas, parse_threads
 from services.zrpc import query, replica_key
 from tests.fixtures.bodies import b64, encoded, frame
 from tests.fixtures.network import endpoint, wait_for
@@ -105,6 +105,18 @@ def test_batcher_groups_compatible_requests_fifo():
     assert b.next_batch() is None
 
 
+def test_a_newer_request_supersedes_the_queued_one_of_its_key():
+    b = Batcher(BatchSettings(max_batch=8, max_wait_ms=0))
+    assert b.put(Pending("decode", "batch", 0, None, supersede="r1")) == []
+    assert b.put(Pending("decode", "batch", 1, None, supersede="r2")) == []
+    assert b.put(Pending("decode", "batch", 2, None)) == []  # no key: replaces nothing, never replaced
+    gone = b.put(Pending("decode", "batch", 3, None, supersede="r1"))
+    assert [p.request for p in gone] == [0]
+    assert [p.request for p in b.put(Pending("encode", "batch", 4, None, supersede="r2"))] == []  # another stage
+    assert [p.request for p in b.next_batch()] == [1, 2, 3]
+    assert [p.request for p in b.put(Pending("decode", "batch", 5, None, supersede="r1"))] == []  # 3 was taken
+
+
 def test_batcher_waits_for_followers():
     # The longest hold the setting allows, and a batch that is full with one follower: next_batch
     # returns as soon as the follower lands, so only a 1 s stall of this process could miss it.
@@ -169,18 +181,13 @@ def test_replicas_parse_and_register():
     assert res.exit_code != 0
 
 
-def test_torch_threads_per_worker_kind(monkeypatch):
-    """--torch-threads: auto gives the stages that run one after another every core and grounding,
-    which overlaps encode, half; N is every kind; kind=N overrides auto for that kind; each worker's
-    command line carries its own kind's count."""
-    assert auto_threads(2) == {"grounding": 1, "svp": 2, "idm": 2}
-    assert auto_threads(1) == {"grounding": 1, "svp": 1, "idm": 1}
-    assert auto_threads(16) == {"grounding": 8, "svp": 16, "idm": 16}
-    monkeypatch.setattr("services.launcher.usable_cores", lambda: 4)
-    assert parse_threads("auto") == parse_threads("") == {"grounding": 2, "svp": 4, "idm": 4}
+def test_torch_threads_per_worker_kind():
+    """--torch-threads: N for every kind, kind=N for that kind (the rest 1); each worker's command line
+    carries its own kind's count."""
+    assert parse_threads("") == ServeSettings(preset="debug").torch_threads == {"grounding": 1, "svp": 1, "idm": 1}
     assert parse_threads("3") == {"grounding": 3, "svp": 3, "idm": 3}
-    assert parse_threads("idm=1") == {"grounding": 2, "svp": 4, "idm": 1}
-    for bad in ("0", "dit=2", "svp=0", "svp=two"):
+    assert parse_threads("svp=2, idm=4") == {"grounding": 1, "svp": 2, "idm": 4}
+    for bad in ("0", "auto", "dit=2", "svp=0", "svp=two"):
         with pytest.raises(ValueError, match="--torch-threads"):
             parse_threads(bad)
     assert ServeSettings(preset="debug", torch_threads=2).torch_threads == {"grounding": 2, "svp": 2, "idm": 2}
@@ -219,3 +226,44 @@ def test_a_decode_goes_to_the_side_queue_even_when_that_queue_is_empty(debug_pol
     assert (len(w.side_batcher), len(w.batcher)) == (1, 0)
     w._receive(Channel([Query(EncodeRequest(images=np.zeros((3, 256, 384, 3), np.uint8)))]), Stage.ENCODE)
     assert (len(w.side_batcher), len(w.batcher)) == (1, 1)
+
+
+def test_a_robots_newer_decode_replaces_its_queued_one_which_is_answered(debug_policy):
+    """Back to back with futures the decodes (seconds on CPU, nice 19) fall behind; a robot's newer
+    decode replaces its older one still queued, and the older query gets a not_found reply (GET
+    /futures of that chunk says so) instead of waiting or being dropped."""
+    from geact_proto import DecodeRequest, Stage, unpackb
+
+    from services.worker import Worker, WorkerSettings
+
+    w = Worker(WorkerSettings(kind="svp", preset="debug", worker_id="q"), policy=debug_policy)
+    cfg = debug_policy.cfg.coae
+    replies = {}
+
+    class Query:
+        def __init__(self, name, req):
+            self.name, self.key_expr = name, "k"
+            self.payload = type("P", (), {"to_bytes": lambda _s: req.packb()})()
+
+        def reply(self, _key, payload, attachment=None):
+            replies[self.name] = unpackb(payload)
+
+        def drop(self):
+            pass
+
+    class Channel:
+        def __init__(self, items):
+            self.items = list(items)
+
+        def recv(self):
+            if not self.items:
+                raise RuntimeError("closed")
+            return self.items.pop(0)
+
+    lat = np.zeros((1, 3, 6, cfg.tokens_per_frame, cfg.latent_channels), np.float32)
+    w._receive(Channel([Query(n, DecodeRequest(latents=lat, robot_id=r))
+                        for n, r in (("a1", "a"), ("b1", "b"), ("anon", None), ("a2", "a"))]), Stage.DECODE)
+    assert [p.request.robot_id for p in w.side_batcher._items] == ["b", None, "a"]
+    assert list(replies) == ["a1"]
+    env = replies["a1"]["error"]
+    assert env["code"] == "not_found" and "superseded" in env["message"] and env["stage"] == "decode", env

@@ -30,6 +30,7 @@ from geact_proto.schemas._types import (
     EmbodimentName,
     Instruction,
     RequestId,
+    RobotId,
     Seed,
     SparseActions,
     StageTimings,
@@ -95,6 +96,9 @@ class EncodeResult(StageResult):
 
 class DecodeRequest(StageRequest):
     latents: AnyLatents  # [..., N, C]
+    # whose chunk: a newer decode of the same robot replaces one still waiting in the worker's queue
+    # (its frames would show a plan the robot has already left; docs/serving.md, "Predicted frames")
+    robot_id: RobotId | None = None
 
 
 class DecodeResult(StageResult):
