@@ -119,17 +119,19 @@ def test_act_with_an_execution_state(stack):
     assert ActionChunk.from_json_dict(r.json()).validate_for("aloha").actions.shape == (52, 14)
     robots = {e["robot_id"]: e for e in c.get("/console/state").json()["robots"]}
     assert robots["rtc1"]["execution"] == {"frozen": 3, "remaining": 22, "guided": 22, "max_guidance": 5.0,
-                                           "prev_chunk_id": "c0"}
+                                           "prev_chunk_id": "c0", "jacobian": "vjp"}
     for execution, field in (({"remaining_actions": prev, "delay_steps": 23}, "execution.delay_steps"),
                              ({"remaining_actions": [[0.0] * 7], "delay_steps": 0}, "execution.remaining_actions"),
                              ({"delay_steps": 0}, "execution.remaining_actions"),
                              ({"remaining_actions": prev, "delay_steps": 1, "beta": 5}, "execution.beta"),
+                             ({"remaining_actions": prev, "delay_steps": 1, "jacobian": "exact"}, "execution.jacobian"),
                              ([1, 2], "execution")):
         r = c.post("/act", json=json_body(execution=execution))
         assert r.status_code == 422 and r.json()["error"]["field"] == field, (execution, r.text)
     schema = c.get("/openapi.json").json()["paths"]["/act"]["post"]["requestBody"]["content"]
     props = schema["application/json"]["schema"]["properties"]["execution"]["properties"]
-    assert {"remaining_actions", "delay_steps", "max_guidance", "execution_horizon", "prev_chunk_id"} == set(props)
+    assert {"remaining_actions", "delay_steps", "max_guidance", "execution_horizon", "prev_chunk_id",
+            "jacobian"} == set(props)
 
 
 def _idm_batches(client) -> tuple[float, float]:

@@ -218,7 +218,7 @@ function renderRobot(r) {
   node.querySelector(".instruction").textContent = `“${r.instruction}”`;
   const ex = r.execution; // real-time chunking: the rows the robot froze from the chunk it was executing
   node.querySelector(".model").textContent = `${r.model} · ${r.embodiment}` + (ex ? ` · real-time chunking: ` +
-    `${ex.frozen} of ${ex.remaining} rows frozen, ${ex.guided} guided (β ${ex.max_guidance})` : "");
+    `${ex.frozen} of ${ex.remaining} rows frozen, ${ex.guided} guided (β ${ex.max_guidance}, ${ex.jacobian})` : "");
   node.querySelector(".seq").textContent = String(r.seq);
   const at = node.querySelector(".at");
   const when = new Date(r.time * 1000);
