@@ -14,14 +14,19 @@ from functools import lru_cache
 from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
+import numpy as np
+
 from geact_proto import (
     ACTION_KEY_TEMPLATE,
+    IMAGE_SIZE,
     OBSERVATION_KEY_TEMPLATE,
     ActionChunk,
     Metadata,
+    Observation,
     PredictedFrames,
     action_key,
     futures_key,
+    get_embodiment,
 )
 
 from services.gateway.admission import Admission
@@ -69,8 +74,13 @@ class Gateway:
                         if settings.console_robots > 0 else None)
         self.console_pool = ThreadPoolExecutor(1, thread_name_prefix="console")
         self.futures = FutureStore(settings.futures_kept)  # predicted frames by chunk_id (GET /futures)
+        # The live workers a request has gone through every stage of (warm_state); None: not yet.
+        self._warm_for: tuple | None = None
+        self._warming: asyncio.Future | None = None
 
     def close(self) -> None:
+        if self._warming is not None:
+            self._warming.cancel()
         if self.observations is not None:
             self.observations.stop()
         self.replicas.stop()
@@ -83,6 +93,36 @@ class Gateway:
             self.orchestrator.model = await asyncio.get_running_loop().run_in_executor(
                 self.executor, ask_served_model, self.session)
         return self.orchestrator.model
+
+    def warm_state(self) -> bool:
+        """True once one request has gone through every stage since the set of live workers last
+        changed; else starts that request in the background (one at a time) and returns False.
+
+        Each worker warms its model up at start, but the stack's first request still paid 0.6-2.1 s in
+        the hops (docs/serving.md, "Latency": the first plan hop alone 138-1633 ms against 2 ms
+        steady), so /readyz says ready only after a request of its own has taken every route."""
+        snap = tuple(sorted((stage, tuple(ids)) for stage, ids in self.replicas.snapshot().items()))
+        if snap == self._warm_for:
+            return True
+        if self._warming is None or self._warming.done():
+            self._warming = asyncio.ensure_future(self._warm_up(snap))
+        return False
+
+    async def _warm_up(self, snap: tuple) -> None:
+        t0 = time.perf_counter()
+        try:
+            served = await self.served_model()
+            spec = get_embodiment(served.embodiments[0] if served is not None else "aloha")
+            obs = Observation(embodiment=spec.name, instruction="warm up", robot_id="warm-up",
+                              images={v: np.zeros((*IMAGE_SIZE, 3), np.uint8) for v in spec.views},
+                              state=np.zeros(spec.dof, np.float32))
+            await self.orchestrator.act(obs, False)
+        except Exception as e:  # a worker not answering yet, or failing: /readyz stays 503 and asks again
+            log.warning("warm-up request through every stage failed (%s: %s); /readyz will try again",
+                        type(e).__name__, e)
+            return
+        self._warm_for = snap
+        log.info("warm-up request through every stage took %.0f ms", (time.perf_counter() - t0) * 1e3)
 
     async def metadata(self) -> Metadata:
         """GET /metadata and openpi's metadata frame: the chunk cadence and the embodiments are the

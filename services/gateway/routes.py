@@ -85,13 +85,18 @@ def _count_workers(replicas: ReplicasDep, metrics: MetricsDep) -> dict[str, list
     return snap
 
 
-@router.get("/readyz", summary="200 only when every stage has a live worker")
-async def readyz(replicas: ReplicasDep, metrics: MetricsDep, settings: SettingsDep) -> Response:
+@router.get("/readyz", summary="200 only when every stage has a live worker and a request has gone through them")
+async def readyz(gw: GatewayDep, replicas: ReplicasDep, metrics: MetricsDep, settings: SettingsDep) -> Response:
     snap = _count_workers(replicas, metrics)
     missing = replicas.missing()
     if missing:
         err = StageUnavailable(f"no live worker for stage(s) {missing}", stage=missing[0])
         body = dict(error_body(err), ready=False, missing=missing, workers=snap, instance=settings.instance_id)
+        return JSONResponse(body, status_code=503)
+    if not gw.warm_state():  # the first request through these workers runs now, not in a robot's call
+        err = StageUnavailable("warming up: a request of the gateway's own is going through every stage")
+        body = dict(error_body(err), ready=False, missing=[], warming=True, workers=snap,
+                    instance=settings.instance_id)
         return JSONResponse(body, status_code=503)
     return JSONResponse({"ready": True, "missing": [], "workers": snap, "instance": settings.instance_id})
 

@@ -37,6 +37,22 @@ def stack(debug_policy):
         yield s
 
 
+def test_readyz_waits_for_a_request_through_every_stage(stack):
+    """Ready means a request of the gateway's own has already taken every route (docs/serving.md,
+    "Latency": the first request paid 0.6-2.1 s in the hops): by the time /readyz said 200, each worker
+    has served one request (this module's first test: no client has called yet); a new replica makes
+    it warm up again."""
+    c = stack.client
+    assert {w.worker_id: w.served for w in stack.workers} == {"grounding-a": 1, "svp-a": 2, "idm-a": 1}  # encode+plan
+    extra = stack.add_worker("grounding", "grounding-w")
+    wait_for(lambda: "grounding-w" in c.get("/readyz").json()["workers"]["grounding"], 5, "the new replica")
+    wait_for(lambda: c.get("/readyz").status_code == 200, 10, "warm again")
+    assert sum(w.served for w in stack.workers if w.worker_id.startswith("idm")) == 2
+    extra.stop()
+    stack.workers.remove(extra)
+    wait_for(lambda: c.get("/readyz").status_code == 200, 10, "ready without it")
+
+
 def test_act_json_and_msgpack(stack):
     c = stack.client
     r = c.post("/act", json=json_body(robot_id="r1"))
