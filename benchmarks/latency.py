@@ -38,7 +38,7 @@ from geact_proto import ActionChunk, packb, percentiles, unpackb
 from geact_proto.client import ZenohPolicyClient
 
 from benchmarks.soak.server import ServerUnderTest
-from services.launcher import ServeSettings, parse_threads, replicas_text
+from services.launcher import ServeSettings, parse_replicas, parse_threads, replicas_text
 
 HEADERS = {"content-type": "application/msgpack", "accept": "application/msgpack"}
 
@@ -185,12 +185,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runtime", default="default", help="geact_server/runtime.py: eager, default, compiled, ...")
     ap.add_argument("--threads", type=int, default=2, help="torch threads in process")
     ap.add_argument("--worker-threads", default="1", help="`geact serve --torch-threads`: N or kind=N,... (default 1)")
+    ap.add_argument("--replicas", default="", help="`geact serve --replicas`, e.g. svp=2 (default one worker per kind)")
     ap.add_argument("--calls", type=int, default=30, help="timed calls per path (after 3 warm-up calls)")
     ap.add_argument("--block", type=int, default=5)
     ap.add_argument("--robots", type=int, default=8)
     ap.add_argument("--out", default=None, help="also write the figures here (JSON)")
     a = ap.parse_args(argv)
-    stack = ServerUnderTest(ServeSettings(preset=a.preset, runtime=a.runtime,
+    stack = ServerUnderTest(ServeSettings(preset=a.preset, runtime=a.runtime, replicas=parse_replicas(a.replicas),
                                           torch_threads=parse_threads(a.worker_threads)))
     times: dict[str, list[float]] = defaultdict(list)
     parts: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
@@ -237,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = {"in process, before the stack started": {**_row(alone), "stack_cores": 0.0},
             **{k: {**_row(v), "stack_cores": round(statistics.median(busy[k]), 2)} for k, v in times.items()}}
     print(f"\n{a.preset} preset, runtime {a.runtime}, {a.threads} torch threads in process, per worker "
-          f"{replicas_text(stack.serve.torch_threads)}\n")
+          f"{replicas_text(stack.serve.torch_threads)}, replicas {replicas_text(stack.serve.replicas)}\n")
     print("| path | p50 (ms) | p90 (ms) | stack's CPU cores busy (median over blocks) |\n|---|---:|---:|---:|")
     for k, r in rows.items():
         print(f"| {k} | {r['p50_ms']} | {r['p90_ms']} | {r['stack_cores']} |")
