@@ -95,8 +95,9 @@ class Gateway:
         return self.orchestrator.model
 
     def warm_state(self) -> bool:
-        """True once one request has gone through every stage since the set of live workers last
-        changed; else starts that request in the background (one at a time) and returns False.
+        """True once requests of the gateway's own have gone through every live worker of every stage
+        since that set last changed; else starts them in the background (one round at a time) and
+        returns False.
 
         Each worker warms its model up at start, but the stack's first request still paid 0.6-2.1 s in
         the hops (docs/serving.md, "Latency": the first plan hop alone 138-1633 ms against 2 ms
@@ -113,10 +114,13 @@ class Gateway:
         try:
             served = await self.served_model()
             spec = get_embodiment(served.embodiments[0] if served is not None else "aloha")
-            obs = Observation(embodiment=spec.name, instruction="warm up", robot_id="warm-up",
-                              images={v: np.zeros((*IMAGE_SIZE, 3), np.uint8) for v in spec.views},
-                              state=np.zeros(spec.dof, np.float32))
-            await self.orchestrator.act(obs, False)
+            # as many at once as the most replicated stage has replicas: each pick takes the replica with
+            # the fewest requests in flight, so every replica of every stage gets one
+            n = max((len(ids) for _, ids in snap), default=1)
+            images = {v: np.zeros((*IMAGE_SIZE, 3), np.uint8) for v in spec.views}
+            await asyncio.gather(*(self.orchestrator.act(
+                Observation(embodiment=spec.name, instruction="warm up", robot_id=f"warm-up-{i}", images=images,
+                            state=np.zeros(spec.dof, np.float32)), False) for i in range(n)))
         except Exception as e:  # a worker not answering yet, or failing: /readyz stays 503 and asks again
             log.warning("warm-up request through every stage failed (%s: %s); /readyz will try again",
                         type(e).__name__, e)

@@ -41,13 +41,14 @@ def test_readyz_waits_for_a_request_through_every_stage(stack):
     """Ready means a request of the gateway's own has already taken every route (docs/serving.md,
     "Latency": the first request paid 0.6-2.1 s in the hops): by the time /readyz said 200, each worker
     has served one request (this module's first test: no client has called yet); a new replica makes
-    it warm up again."""
+    it warm up again, through every replica."""
     c = stack.client
     assert {w.worker_id: w.served for w in stack.workers} == {"grounding-a": 1, "svp-a": 2, "idm-a": 1}  # encode+plan
     extra = stack.add_worker("grounding", "grounding-w")
     wait_for(lambda: "grounding-w" in c.get("/readyz").json()["workers"]["grounding"], 5, "the new replica")
     wait_for(lambda: c.get("/readyz").status_code == 200, 10, "warm again")
-    assert sum(w.served for w in stack.workers if w.worker_id.startswith("idm")) == 2
+    # two grounding replicas: two requests at once, one through each
+    assert (extra.served, stack.worker("grounding-a").served, stack.worker("idm-a").served) == (1, 2, 3)
     extra.stop()
     stack.workers.remove(extra)
     wait_for(lambda: c.get("/readyz").status_code == 200, 10, "ready without it")
