@@ -214,7 +214,7 @@ class Worker:
                 self._error(query, closing, stage)
                 continue
             # A robot's newer decode replaces its older one still queued: back to back with futures a
-            # decode (seconds on CPU, at nice 19) falls behind the chunks, and frames of a plan the robot
+            # decode (~0.5 s of a core at nice 19 on small) falls behind the chunks, and frames of a plan the robot
             # has left are worth less than the next one's. The replaced request is answered, not dropped.
             robot = getattr(req, "robot_id", None) if side else None
             for old in batcher.put(Pending(stage, key, req, query, t_recv, supersede=robot)):
