@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from benchmarks.chunking.cli import main
 from benchmarks.chunking.metrics import arm_joints, mean_jerk, switch_steps
@@ -23,6 +24,7 @@ def test_metrics_on_known_commands():
     assert mean_jerk(ramp, 0.5, joints) == 6 / 0.5**3 and mean_jerk(a[:3], 0.1, joints) == 0.0
 
 
+@pytest.mark.slow  # 40 episodes of 40 steps, model and expert (~20 s): make test keeps its margin under 15 min
 def test_smoke_run_writes_the_table_and_plot(tmp_path, capsys):
     out = tmp_path / "chunking"
     rc = main(["--episodes", "1", "--delays", "0,3", "--task", "pick-red-cube-left", "--max-steps", "40",
