@@ -48,10 +48,11 @@ def _row(xs: list[float]) -> dict:
     return {"p50_ms": q["p50"], "p90_ms": q["p90"], "n": len(xs)}
 
 
-class Paths:
-    """One callable per path; each returns the reply's timing_ms (or {} in process)."""
+class InProcess:
+    """The model in this process (what `geact bench` reports as --runtime): built once, before the stack
+    starts, and timed both then and interleaved with the served paths."""
 
-    def __init__(self, preset: str, runtime: str, threads: int, stack: ServerUnderTest):
+    def __init__(self, preset: str, runtime: str, threads: int):
         import torch
 
         from geact_server.bench import synthetic_observation
@@ -60,6 +61,22 @@ class Paths:
         torch.set_num_threads(threads)
         self.obs = synthetic_observation()
         self.policy = Policy.from_preset(preset).set_runtime(runtime)
+
+    def times(self, calls: int) -> list[float]:
+        """Policy.act latencies (ms), back to back."""
+        out = []
+        for _ in range(calls):
+            t = time.perf_counter()
+            self.policy.act(self.obs)
+            out.append((time.perf_counter() - t) * 1e3)
+        return out
+
+
+class Paths:
+    """One callable per path; each returns the reply's timing_ms (or {} in process)."""
+
+    def __init__(self, local: InProcess, stack: ServerUnderTest):
+        self.obs, self.policy = local.obs, local.policy
         self.http = httpx.Client(timeout=120)
         self.url = stack.url
         body = {**self.obs.to_wire(), "robot_id": "bench"}  # POST /act's body is the observation itself
@@ -68,22 +85,6 @@ class Paths:
         self.zenoh = ZenohPolicyClient(stack.endpoint, timeout=120.0, robot_id="bench-z")
         self.fetches: list[threading.Thread] = []
         self.decoded = self.superseded = 0  # the futures' fates (a robot's newer decode replaces its queued one)
-
-    @staticmethod
-    def alone(preset: str, runtime: str, threads: int, calls: int) -> list[float]:
-        """Policy.act latencies (ms) with nothing else running: before the stack starts."""
-        import torch
-
-        from geact_server.bench import synthetic_observation
-        from geact_server.policy import Policy
-
-        torch.set_num_threads(threads)
-        obs, policy, out = synthetic_observation(), Policy.from_preset(preset).set_runtime(runtime), []
-        for _ in range(calls):
-            t = time.perf_counter()
-            policy.act(obs)
-            out.append((time.perf_counter() - t) * 1e3)
-        return out
 
     def inprocess(self) -> dict:
         self.policy.act(self.obs)
@@ -198,13 +199,14 @@ def main(argv: list[str] | None = None) -> int:
     busy: dict[str, list[float]] = defaultdict(list)  # the stack's CPU cores in use during each block
     # The in-process path once before the stack exists too: if it differs from the interleaved row, the
     # stack's processes (not the model) are what the in-process figure pays for.
-    alone = Paths.alone(a.preset, a.runtime, a.threads, 3 + a.calls)[3:]
+    local = InProcess(a.preset, a.runtime, a.threads)
+    alone = local.times(3 + a.calls)[3:]
     try:
         t = time.perf_counter()
         stack.start()
         stack.wait_ready()
         ready_s = round(time.perf_counter() - t, 1)  # launch to /readyz: model loads and every worker's warm-up
-        paths = Paths(a.preset, a.runtime, a.threads, stack)
+        paths = Paths(local, stack)
         calls = {"in process": paths.inprocess, "POST /act": paths.act, "Zenoh": paths.zenoh_act,
                  "POST /act + future": paths.act_future}
         t = time.perf_counter()

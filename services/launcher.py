@@ -60,16 +60,20 @@ def loopback_settings(**kw) -> ServeSettings:
     return ServeSettings(http_port=free_port(), zenoh_listen=f"tcp/127.0.0.1:{free_port()}", **kw)
 
 
-def parse_replicas(text: str) -> dict[str, int]:
-    """'svp=2,idm=1' -> {'grounding': 1, 'svp': 2, 'idm': 1} (every kind at least once)."""
-    out = {k: 1 for k in WORKER_KINDS}
+def per_kind(text: str, flag: str, default: int) -> dict[str, int]:
+    """'svp=2,idm=3' -> {'grounding': default, 'svp': 2, 'idm': 3}; a bad item is a ValueError naming `flag`."""
+    out = {k: default for k in WORKER_KINDS}
     for part in (p.strip() for p in (text or "").split(",") if p.strip()):
         kind, _, n = part.partition("=")
         if kind not in WORKER_KINDS or not n.isdigit() or int(n) < 1:
-            raise ValueError(f"--replicas: expected kind=N with kind in {list(WORKER_KINDS)} and N >= 1, "
-                             f"got {part!r}")
+            raise ValueError(f"{flag}: expected kind=N with kind in {list(WORKER_KINDS)} and N >= 1, got {part!r}")
         out[kind] = int(n)
     return out
+
+
+def parse_replicas(text: str) -> dict[str, int]:
+    """'svp=2,idm=1' -> {'grounding': 1, 'svp': 2, 'idm': 1} (every kind at least once)."""
+    return per_kind(text, "--replicas", 1)
 
 
 def replicas_text(replicas: dict[str, int]) -> str:
@@ -90,14 +94,7 @@ def parse_threads(text: str) -> dict[str, int]:
         if int(text) < 1:
             raise ValueError(f"--torch-threads: expected N >= 1 or kind=N,..., got {text!r}")
         return {k: int(text) for k in WORKER_KINDS}
-    out = {k: DEFAULT_TORCH_THREADS for k in WORKER_KINDS}
-    for part in (p.strip() for p in text.split(",") if p.strip()):
-        kind, _, n = part.partition("=")
-        if kind not in WORKER_KINDS or not n.isdigit() or int(n) < 1:
-            raise ValueError(f"--torch-threads: expected N >= 1 or kind=N,... with kind in {list(WORKER_KINDS)} "
-                             f"and N >= 1, got {part!r}")
-        out[kind] = int(n)
-    return out
+    return per_kind(text, "--torch-threads", DEFAULT_TORCH_THREADS)
 
 
 @dataclass(frozen=True)

@@ -196,6 +196,32 @@ def test_torch_threads_per_worker_kind():
     assert got == {"grounding-0": 1, "svp-0": 3, "idm-0": 2}
 
 
+class _Query:
+    """A zenoh.Query stand-in for Worker._receive: the request's bytes; replies kept by name."""
+
+    def __init__(self, req, name: str = "q", replies: dict | None = None):
+        self.name, self.key_expr, self.replies = name, "k", replies if replies is not None else {}
+        self.payload = type("P", (), {"to_bytes": lambda _s: req.packb()})()
+
+    def reply(self, _key, payload, attachment=None):
+        self.replies[self.name] = payload
+
+    def drop(self):
+        pass
+
+
+class _Channel:
+    """A FifoChannel stand-in: these queries, then closed (recv raises, as after undeclare)."""
+
+    def __init__(self, items):
+        self.items = list(items)
+
+    def recv(self):
+        if not self.items:
+            raise RuntimeError("closed")
+        return self.items.pop(0)
+
+
 def test_a_decode_goes_to_the_side_queue_even_when_that_queue_is_empty(debug_policy):
     """The svp worker's decodes (off the action path) have their own queue and compute thread. The
     routing once tested the side Batcher's truthiness, and an empty Batcher (it has __len__) is falsy,
@@ -207,29 +233,15 @@ def test_a_decode_goes_to_the_side_queue_even_when_that_queue_is_empty(debug_pol
 
     w = Worker(WorkerSettings(kind="svp", preset="debug", worker_id="q"), policy=debug_policy)
     cfg = debug_policy.cfg.coae
-
-    class Query:
-        def __init__(self, req):
-            self.payload, self.key_expr = type("P", (), {"to_bytes": lambda _s: req.packb()})(), "k"
-
-    class Channel:
-        def __init__(self, items):
-            self.items = list(items)
-
-        def recv(self):
-            if not self.items:
-                raise RuntimeError("closed")
-            return self.items.pop(0)
-
     lat = np.zeros((1, 3, 6, cfg.tokens_per_frame, cfg.latent_channels), np.float32)
-    w._receive(Channel([Query(DecodeRequest(latents=lat))]), Stage.DECODE)
+    w._receive(_Channel([_Query(DecodeRequest(latents=lat))]), Stage.DECODE)
     assert (len(w.side_batcher), len(w.batcher)) == (1, 0)
-    w._receive(Channel([Query(EncodeRequest(images=np.zeros((3, 256, 384, 3), np.uint8)))]), Stage.ENCODE)
+    w._receive(_Channel([_Query(EncodeRequest(images=np.zeros((3, 256, 384, 3), np.uint8)))]), Stage.ENCODE)
     assert (len(w.side_batcher), len(w.batcher)) == (1, 1)
 
 
 def test_a_robots_newer_decode_replaces_its_queued_one_which_is_answered(debug_policy):
-    """Back to back with futures the decodes (seconds on CPU, nice 19) fall behind; a robot's newer
+    """Back to back with futures the decodes (~0.5 s of a core at nice 19) fall behind; a robot's newer
     decode replaces its older one still queued, and the older query gets a not_found reply (GET
     /futures of that chunk says so) instead of waiting or being dropped."""
     from geact_proto import DecodeRequest, Stage, unpackb
@@ -239,31 +251,10 @@ def test_a_robots_newer_decode_replaces_its_queued_one_which_is_answered(debug_p
     w = Worker(WorkerSettings(kind="svp", preset="debug", worker_id="q"), policy=debug_policy)
     cfg = debug_policy.cfg.coae
     replies = {}
-
-    class Query:
-        def __init__(self, name, req):
-            self.name, self.key_expr = name, "k"
-            self.payload = type("P", (), {"to_bytes": lambda _s: req.packb()})()
-
-        def reply(self, _key, payload, attachment=None):
-            replies[self.name] = unpackb(payload)
-
-        def drop(self):
-            pass
-
-    class Channel:
-        def __init__(self, items):
-            self.items = list(items)
-
-        def recv(self):
-            if not self.items:
-                raise RuntimeError("closed")
-            return self.items.pop(0)
-
     lat = np.zeros((1, 3, 6, cfg.tokens_per_frame, cfg.latent_channels), np.float32)
-    w._receive(Channel([Query(n, DecodeRequest(latents=lat, robot_id=r))
-                        for n, r in (("a1", "a"), ("b1", "b"), ("anon", None), ("a2", "a"))]), Stage.DECODE)
+    w._receive(_Channel([_Query(DecodeRequest(latents=lat, robot_id=r), n, replies)
+                         for n, r in (("a1", "a"), ("b1", "b"), ("anon", None), ("a2", "a"))]), Stage.DECODE)
     assert [p.request.robot_id for p in w.side_batcher._items] == ["b", None, "a"]
     assert list(replies) == ["a1"]
-    env = replies["a1"]["error"]
+    env = unpackb(replies["a1"])["error"]
     assert env["code"] == "not_found" and "superseded" in env["message"] and env["stage"] == "decode", env
